@@ -134,7 +134,9 @@ class ModelMetadata:
         try:
             version = int(props[SCHEMA_KEY])
         except ValueError:
-            raise ModelContractError(f"{source}: schema version {props[SCHEMA_KEY]!r} is not an integer") from None
+            raise ModelContractError(
+                f"{source}: schema version {props[SCHEMA_KEY]!r} is not an integer"
+            ) from None
         if version != SCHEMA_VERSION:
             raise ModelContractError(
                 f"{source} uses mlsbrn model schema {version}; this mlsbrn-geo reads schema {SCHEMA_VERSION}. "
@@ -153,7 +155,9 @@ class ModelMetadata:
             if key not in raw:
                 raise ModelContractError(f"{source}: metadata lacks required field '{key}'")
             if not isinstance(raw[key], typ):
-                raise ModelContractError(f"{source}: metadata field '{key}' has the wrong type ({raw[key]!r})")
+                raise ModelContractError(
+                    f"{source}: metadata field '{key}' has the wrong type ({raw[key]!r})"
+                )
         known = {f for f in cls.__dataclass_fields__}
         kwargs = {k: v for k, v in raw.items() if k in known}
         if isinstance(kwargs.get("normalisation"), Mapping):

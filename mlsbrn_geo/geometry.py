@@ -57,8 +57,10 @@ def offset_from_height(
     height_m: ArrayLike, gsd_m: ArrayLike, off_nadir_deg: ArrayLike, offset_angle_deg: ArrayLike
 ) -> np.ndarray:
     """Roof-minus-footprint offset ``[..., 2]`` (dx, dy) in pixels for buildings of ``height_m``."""
-    mag = np.asarray(height_m, dtype=np.float64) * np.tan(np.radians(off_nadir_deg)) / np.asarray(
-        gsd_m, dtype=np.float64
+    mag = (
+        np.asarray(height_m, dtype=np.float64)
+        * np.tan(np.radians(off_nadir_deg))
+        / np.asarray(gsd_m, dtype=np.float64)
     )
     phi = np.radians(np.asarray(offset_angle_deg, dtype=np.float64))
     return np.stack(np.broadcast_arrays(mag * np.cos(phi), mag * np.sin(phi)), axis=-1)
@@ -66,8 +68,10 @@ def offset_from_height(
 
 def offset_magnitude_px(height_m: ArrayLike, gsd_m: ArrayLike, off_nadir_deg: ArrayLike) -> np.ndarray:
     """``|offset|`` in pixels: ``h * tan(theta) / gsd``."""
-    return np.asarray(height_m, dtype=np.float64) * np.tan(np.radians(off_nadir_deg)) / np.asarray(
-        gsd_m, dtype=np.float64
+    return (
+        np.asarray(height_m, dtype=np.float64)
+        * np.tan(np.radians(off_nadir_deg))
+        / np.asarray(gsd_m, dtype=np.float64)
     )
 
 

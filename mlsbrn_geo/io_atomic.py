@@ -37,7 +37,9 @@ def atomic_path(path: PathLike, overwrite: bool = False) -> Iterator[Path]:
     file name with the right extension (GDAL drivers) get one: the temporary name keeps the suffix.
     """
     target = check_writable(path, overwrite)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=f".part{target.suffix}", dir=target.parent)
+    fd, tmp_name = tempfile.mkstemp(
+        prefix=f".{target.name}.", suffix=f".part{target.suffix}", dir=target.parent
+    )
     os.close(fd)
     tmp = Path(tmp_name)
     tmp.unlink()  # writers create the file themselves (GDAL refuses to open an empty file as GPKG)
@@ -47,7 +49,9 @@ def atomic_path(path: PathLike, overwrite: bool = False) -> Iterator[Path]:
     except OSError as exc:
         _cleanup(tmp)
         if exc.errno == errno.ENOSPC:
-            raise OutputError(f"disk full while writing {target}; free space or choose another location") from None
+            raise OutputError(
+                f"disk full while writing {target}; free space or choose another location"
+            ) from None
         raise
     except BaseException:
         _cleanup(tmp)

@@ -1,0 +1,203 @@
+"""Polygon metrics for building footprints, shared by ``training/`` and the core.
+
+Two protocols are reported side by side, always named:
+
+* ``strict``: one-to-one matching, greedy by descending score; a prediction takes the unmatched truth
+  polygon of highest IoU if that IoU >= the threshold. Every image counts, also those with no truth or no
+  prediction. This is the SpaceNet-style protocol and the one the project's targets use.
+* ``reference``: the protocol of the public MLS-BRN / LOFT evaluation code: every (prediction, truth) pair
+  with IoU >= the threshold counts as a true positive (no one-to-one matching, so TP can exceed the number
+  of buildings), FP = predictions - TP, FN = truth - TP, and images with no truth or no prediction are
+  skipped.
+
+Polygons are repaired with ``buffer(0)``; polygons with area below ``min_area`` (in the units of the
+coordinates squared: 500 px^2 in the reference protocol) are dropped from predictions and truth alike.
+Offset end-point error, height errors are computed over the strict matches; angle errors per image.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import shapely
+from shapely.geometry.base import BaseGeometry
+from shapely.strtree import STRtree
+
+from .geometry import ViewGeometry, angle_diff_deg
+
+
+def _clean(polys: Sequence[BaseGeometry]) -> np.ndarray:
+    arr = np.asarray(list(polys), dtype=object)
+    if arr.size == 0:
+        return np.empty(0, dtype=object)
+    bad = ~shapely.is_valid(arr)
+    if bad.any():
+        arr[bad] = shapely.buffer(arr[bad], 0)
+    return arr
+
+
+def iou_matrix(pred: Sequence[BaseGeometry], truth: Sequence[BaseGeometry]) -> np.ndarray:
+    """Polygon IoU ``[len(pred), len(truth)]``; pairs whose envelopes do not meet are 0.
+
+    Candidate pairs come from an STR-tree query; areas are computed vectorised (shapely 2).
+    """
+    p = np.asarray(list(pred), dtype=object)
+    t = np.asarray(list(truth), dtype=object)
+    out = np.zeros((len(p), len(t)), dtype=np.float64)
+    if len(p) == 0 or len(t) == 0:
+        return out
+    tree = STRtree(t)
+    pi, ti = tree.query(p, predicate="intersects")
+    if len(pi) == 0:
+        return out
+    inter = shapely.area(shapely.intersection(p[pi], t[ti]))
+    union = shapely.area(p[pi]) + shapely.area(t[ti]) - inter
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out[pi, ti] = np.where(union > 0, inter / union, 0.0)
+    return out
+
+
+def match_greedy(iou: np.ndarray, scores: Sequence[float], threshold: float = 0.5) -> List[Tuple[int, int]]:
+    """One-to-one matches ``(pred_index, truth_index)``, predictions taken by descending score.
+
+    Ties in score keep the input order (stable sort).
+    """
+    matches: List[Tuple[int, int]] = []
+    if iou.size == 0:
+        return matches
+    taken = np.zeros(iou.shape[1], dtype=bool)
+    for i in np.argsort(-np.asarray(scores, dtype=np.float64), kind="stable"):
+        row = np.where(taken, -1.0, iou[i])
+        j = int(np.argmax(row))
+        if row[j] >= threshold:
+            taken[j] = True
+            matches.append((int(i), j))
+    return matches
+
+
+@dataclass
+class Counts:
+    """True positives, false positives and false negatives, with the derived scores."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+
+    def add(self, tp: int, fp: int, fn: int) -> None:
+        self.tp += tp
+        self.fp += fp
+        self.fn += fn
+
+    def as_dict(self) -> Dict[str, float]:
+        precision = self.tp / (self.tp + self.fp) if self.tp + self.fp else 0.0
+        recall = self.tp / (self.tp + self.fn) if self.tp + self.fn else 0.0
+        f1 = 2 * precision * recall / (precision + recall) if precision + recall else 0.0
+        return {
+            "f1": f1,
+            "precision": precision,
+            "recall": recall,
+            "tp": self.tp,
+            "fp": self.fp,
+            "fn": self.fn,
+        }
+
+
+@dataclass
+class FootprintEvaluator:
+    """Accumulates per-image results; :meth:`summary` pools them over images.
+
+    Args:
+        iou_threshold: IoU for a true positive (0.5).
+        min_area: polygons smaller than this (coordinate units squared) are dropped on both sides.
+        score_threshold: predictions with a lower score are dropped (the reference uses 0.4).
+    """
+
+    iou_threshold: float = 0.5
+    min_area: float = 500.0
+    score_threshold: float = 0.0
+    strict: Counts = field(default_factory=Counts)
+    reference: Counts = field(default_factory=Counts)
+    _offset_err: List[float] = field(default_factory=list)
+    _height_err: List[float] = field(default_factory=list)
+    _angle_err: List[float] = field(default_factory=list)
+    _tan_err: List[float] = field(default_factory=list)
+    n_images: int = 0
+
+    def add_image(
+        self,
+        pred_polys: Sequence[BaseGeometry],
+        pred_scores: Optional[Sequence[float]],
+        gt_polys: Sequence[BaseGeometry],
+        pred_offsets: Optional[Sequence[Sequence[float]]] = None,
+        gt_offsets: Optional[Sequence[Sequence[float]]] = None,
+        pred_heights: Optional[Sequence[float]] = None,
+        gt_heights: Optional[Sequence[float]] = None,
+        pred_view: Optional[ViewGeometry] = None,
+        gt_view: Optional[ViewGeometry] = None,
+    ) -> List[Tuple[int, int]]:
+        """Add one image; returns the strict matches as indices into the *given* sequences.
+
+        Offsets are ``[n, 2]`` pixels (roof - footprint), heights metres; each pair of optional
+        arguments is used when both sides are given.
+        """
+        self.n_images += 1
+        n_pred = len(pred_polys)
+        scores = np.ones(n_pred) if pred_scores is None else np.asarray(pred_scores, dtype=np.float64)
+        p_all, g_all = _clean(pred_polys), _clean(gt_polys)
+        p_keep = np.flatnonzero(
+            (shapely.area(p_all) >= self.min_area) & (scores >= self.score_threshold)
+            if n_pred
+            else np.zeros(0, bool)
+        )
+        g_keep = np.flatnonzero(shapely.area(g_all) >= self.min_area if len(g_all) else np.zeros(0, bool))
+        iou = iou_matrix(p_all[p_keep], g_all[g_keep])
+
+        matches = [
+            (int(p_keep[i]), int(g_keep[j])) for i, j in match_greedy(iou, scores[p_keep], self.iou_threshold)
+        ]
+        self.strict.add(len(matches), len(p_keep) - len(matches), len(g_keep) - len(matches))
+        if len(p_keep) and len(g_keep):
+            tp_ref = int((iou >= self.iou_threshold).sum())
+            self.reference.add(tp_ref, len(p_keep) - tp_ref, len(g_keep) - tp_ref)
+
+        if pred_offsets is not None and gt_offsets is not None and matches:
+            po, go = (
+                np.asarray(pred_offsets, float).reshape(-1, 2),
+                np.asarray(gt_offsets, float).reshape(-1, 2),
+            )
+            mi, mj = np.array(matches).T
+            self._offset_err.extend(np.hypot(*(po[mi] - go[mj]).T).tolist())
+        if pred_heights is not None and gt_heights is not None and matches:
+            ph, gh = np.asarray(pred_heights, float).reshape(-1), np.asarray(gt_heights, float).reshape(-1)
+            mi, mj = np.array(matches).T
+            self._height_err.extend((ph[mi] - gh[mj]).tolist())
+        if pred_view is not None and gt_view is not None:
+            self._angle_err.append(
+                float(angle_diff_deg(pred_view.offset_angle_deg, gt_view.offset_angle_deg))
+            )
+            self._tan_err.append(abs(pred_view.tan_off_nadir - gt_view.tan_off_nadir))
+        return matches
+
+    def summary(self) -> Dict[str, object]:
+        """Pooled metrics; errors are ``None`` where nothing was measured."""
+
+        def mean(v: List[float]) -> Optional[float]:
+            return float(np.mean(v)) if v else None
+
+        h = np.asarray(self._height_err)
+        return {
+            "strict": self.strict.as_dict(),
+            "reference": self.reference.as_dict(),
+            "offset_epe_px": mean(self._offset_err),
+            "height_mae_m": float(np.mean(np.abs(h))) if h.size else None,
+            "height_rmse_m": float(np.sqrt(np.mean(h**2))) if h.size else None,
+            "offset_angle_mae_deg": mean(self._angle_err),
+            "off_nadir_error_tan": mean(self._tan_err),
+            "n_images": self.n_images,
+            "n_matched": self.strict.tp,
+            "iou_threshold": self.iou_threshold,
+            "min_area": self.min_area,
+            "score_threshold": self.score_threshold,
+        }
