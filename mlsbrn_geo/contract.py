@@ -124,7 +124,7 @@ class ModelMetadata:
         return {SCHEMA_KEY: str(self.schema_version), METADATA_KEY: json.dumps(d, sort_keys=True)}
 
     @classmethod
-    def from_props(cls, props: Mapping[str, str], source: str = "model") -> "ModelMetadata":
+    def from_props(cls, props: Mapping[str, str], source: str = "model") -> ModelMetadata:
         """Parse and validate ``metadata_props``; raise :class:`ModelContractError` with a fix."""
         if SCHEMA_KEY not in props or METADATA_KEY not in props:
             raise ModelContractError(
@@ -149,7 +149,7 @@ class ModelMetadata:
         return cls.from_dict(raw, source=source)
 
     @classmethod
-    def from_dict(cls, raw: Mapping[str, Any], source: str = "model") -> "ModelMetadata":
+    def from_dict(cls, raw: Mapping[str, Any], source: str = "model") -> ModelMetadata:
         required = {"model_name": str, "model_version": str, "tile_size": int, "gsd_m": (int, float)}
         for key, typ in required.items():
             if key not in raw:

@@ -241,7 +241,7 @@ class ViewGeometry:
     @classmethod
     def from_sensor(
         cls, off_nadir_deg: float, sensor_azimuth_deg: float, transform: Sequence[float]
-    ) -> "ViewGeometry":
+    ) -> ViewGeometry:
         """From a sensor view (ground incidence and azimuth) and a metric geotransform."""
         return cls(
             off_nadir_deg=float(off_nadir_deg),

@@ -63,7 +63,7 @@ class TqdmProgress:
             self._bar.set_postfix_str(message, refresh=False)
         self._bar.refresh()
 
-    def __enter__(self) -> "TqdmProgress":
+    def __enter__(self) -> TqdmProgress:
         return self
 
     def __exit__(self, *exc: object) -> None:
