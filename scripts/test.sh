@@ -1,0 +1,35 @@
+#!/usr/bin/env bash
+# Set up the development environment (.venv) and run the whole test suite, QGIS plugin tests included.
+#   bash scripts/test.sh            # everything
+#   bash scripts/test.sh -k synth   # extra arguments go to pytest (core + training suites)
+# On a machine without QGIS the plugin tests are skipped with a reason; in CI (CI=true) QGIS is required.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+
+PYTHON=${PYTHON:-python3}
+if [ ! -x .venv/bin/python ]; then
+  "$PYTHON" -m venv .venv
+fi
+.venv/bin/python -m pip install -q --upgrade pip
+# torch/torchvision: on this project's x86_64 machines pip takes torch 2.14.1 + torchvision 0.29.1 from local disk.
+.venv/bin/python -m pip install -q -e ".[dev]"
+
+echo "== lint (ruff)"
+.venv/bin/ruff check .
+
+echo "== core + training tests"
+set +e
+.venv/bin/python -m pytest tests --ignore=tests/qgis "$@"
+rc=$?
+set -e
+if [ "$rc" -eq 5 ]; then
+  echo "error: pytest collected no tests" >&2
+  exit 1
+elif [ "$rc" -ne 0 ]; then
+  exit "$rc"
+fi
+
+if [ -f scripts/test_qgis.sh ]; then
+  echo "== QGIS plugin tests (real QGIS, headless)"
+  bash scripts/test_qgis.sh
+fi
