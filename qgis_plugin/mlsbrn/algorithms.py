@@ -295,7 +295,6 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
         self, parameters: Dict[str, Any], context: QgsProcessingContext, feedback: QgsProcessingFeedback
     ) -> Dict[str, Any]:
         from mlsbrn_geo.api import reconstruct
-
         from mlsbrn_geo.errors import Cancelled, MlsbrnError
         from mlsbrn_geo.progress import CancelToken
 

@@ -1,0 +1,87 @@
+"""Start the plugin the way QGIS does (qgis.utils.loadPlugin/startPlugin) with some modules hidden.
+
+    python load_plugin_without.py PLUGINS_DIR MODULE [MODULE...]
+
+Hidden modules behave as not installed (a meta-path finder raises ModuleNotFoundError for them).
+Prints one JSON object: whether the plugin started, what it pushed to the message bar and the
+Processing log, and what running its algorithm said. Used by test_missing_dependencies.py.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+import tempfile
+
+HIDDEN = set(sys.argv[2:])
+
+
+class _Hide:
+    def find_spec(self, name, path=None, target=None):
+        if name.split(".")[0] in HIDDEN:
+            raise ModuleNotFoundError(f"No module named {name!r}", name=name)
+        return None
+
+
+sys.meta_path.insert(0, _Hide())
+os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # conftest.FakeIface
+sys.path.insert(0, sys.argv[1])
+
+from qgis.core import QgsApplication, QgsProcessingException, QgsProcessingFeedback  # noqa: E402
+
+app = QgsApplication([], True, tempfile.mkdtemp(prefix="qgis-profile-"))
+app.initQgis()
+sys.path.append("/usr/share/qgis/python/plugins")
+from processing.core.Processing import Processing  # noqa: E402
+
+Processing.initialize()
+import processing  # noqa: E402
+import qgis.utils  # noqa: E402
+from conftest import FakeIface  # noqa: E402
+
+logged = []
+QgsApplication.messageLog().messageReceived.connect(lambda text, tag, level: logged.append([tag, text]))
+qgis.utils.iface = FakeIface()
+loaded = qgis.utils.loadPlugin("mlsbrn")
+started = qgis.utils.startPlugin("mlsbrn")
+QgsApplication.processEvents()
+alg = QgsApplication.processingRegistry().algorithmById("mlsbrn:reconstruct")
+can_execute = list(alg.canExecute()) if alg is not None else None
+run_error = None
+from osgeo import gdal  # noqa: E402
+
+image = os.path.join(tempfile.mkdtemp(prefix="mlsbrn-"), "tile.tif")
+ds = gdal.GetDriverByName("GTiff").Create(image, 16, 16, 3, gdal.GDT_Byte)
+ds.SetGeoTransform((500000.0, 0.5, 0.0, 4000000.0, 0.0, -0.5))
+ds = None
+
+
+class _Feedback(QgsProcessingFeedback):
+    errors: list = []
+
+    def reportError(self, error, fatalError=False):  # noqa: N802
+        self.errors.append(error)
+
+
+feedback = _Feedback()
+try:
+    processing.run("mlsbrn:reconstruct", {"INPUT": image, "OUTPUT": "TEMPORARY_OUTPUT"}, feedback=feedback)
+except QgsProcessingException as exc:
+    run_error = " ".join([str(exc), *feedback.errors])
+print(
+    json.dumps(
+        {
+            "loaded": loaded,
+            "started": started,
+            "hidden_importable": [m for m in HIDDEN if m in sys.modules],
+            "message_bar": [text for _, text, _ in qgis.utils.iface.bar.messages],
+            "log": [text for tag, text in logged if tag == "MLS-BRN"],
+            "can_execute": can_execute,
+            "run_error": run_error,
+        }
+    )
+)
+sys.stdout.flush()
+os._exit(0)  # skip QGIS teardown
