@@ -1,0 +1,398 @@
+"""Python API: ``reconstruct(image, model)`` -> :class:`ReconstructionResult` (buildings in the map CRS).
+
+Example (a notebook)::
+
+    from mlsbrn_geo.api import reconstruct
+    res = reconstruct("scene.tif", "model.onnx", regularise="right_angles", tolerance_m=1.0)
+    res.buildings.plot(column="height_m")
+    res.to_gpkg("scene_buildings.gpkg")
+    res.to_cityjson("scene_buildings.city.json")
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional, Sequence, Union
+
+import geopandas as gpd
+import numpy as np
+
+from . import __version__, geometry
+from .buildings import BuildingOptions, assemble
+from .errors import InputError
+from .geometry import ViewGeometry
+from .model import OnnxModel, Predictor
+from .progress import CancelToken, ProgressCallback, check, report
+from .raster import RasterSource
+from .regularise import METHODS
+from .tiling import (
+    PostParams,
+    TileBuildings,
+    image_angles,
+    merge_tiles,
+    plan_tiles,
+    required_overlap,
+    run_tile,
+)
+
+PathLike = Union[str, "os.PathLike[str]"]
+
+DATA_DIR = Path(__file__).resolve().parent / "data"
+DEFAULT_MODEL = DATA_DIR / "models" / "default.onnx"
+SAMPLE_DIR = DATA_DIR / "sample"
+ANGLE_MODES = ("predicted", "metadata", "auto")
+FOOTPRINT_SOURCES = ("rofe", "roof_offset")
+
+
+def default_model_path() -> Path:
+    """The embedded default model; :class:`InputError` when none is embedded in this install."""
+    if DEFAULT_MODEL.is_file():
+        return DEFAULT_MODEL
+    raise InputError(
+        f"no default model is embedded in this mlsbrn-geo install (expected {DEFAULT_MODEL}); "
+        "pass a model exported by `mlsbrn-train export` with --model PATH.onnx (API: model=PATH)"
+    )
+
+
+@dataclass
+class ReconstructionResult:
+    """Output of :func:`reconstruct`.
+
+    Attributes:
+        buildings: footprints (GeoDataFrame, output CRS) with the attributes of :mod:`mlsbrn_geo.buildings`.
+        roofs: roof polygons, same ids.
+        view: the :class:`ViewGeometry` used (source image axes, metric GSD); ``angle_source`` says
+            whether it is "predicted" or "metadata".
+        run: the run record (model, version, image, angles, parameters, timings).
+        metric_crs: the metric CRS used for CityJSON (the work CRS).
+    """
+
+    buildings: gpd.GeoDataFrame
+    roofs: gpd.GeoDataFrame
+    view: ViewGeometry
+    angle_source: str
+    run: Dict[str, Any]
+    metric_crs: Any = None
+    dem: Optional[PathLike] = None
+    tiles: list = field(default_factory=list, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.buildings)
+
+    def to_gpkg(self, path: PathLike, overwrite: bool = False) -> Path:
+        """GeoPackage with layers ``buildings``, ``roofs`` and the run record table ``mlsbrn_run``."""
+        from .export.gpkg import write_gpkg
+
+        t0 = time.perf_counter()
+        write_gpkg(self.buildings, self.roofs, path, run=self.run, overwrite=overwrite)
+        self.run.setdefault("timings", {})["write_gpkg"] = time.perf_counter() - t0
+        return Path(path)
+
+    def cityjson_document(self, dem: Optional[PathLike] = None) -> Dict[str, Any]:
+        from .export.cityjson import build_cityjson, sample_dem
+
+        b = self.buildings
+        if self.metric_crs is not None and b.crs is not None and b.crs != self.metric_crs:
+            b = b.to_crs(self.metric_crs)
+        dem = dem if dem is not None else self.dem
+        base = None
+        if dem is not None and len(b):
+            pts = np.array([(p.x, p.y) for p in b.geometry.representative_point()])
+            base = sample_dem(dem, pts, b.crs)
+        attrs = b.drop(columns="geometry").to_dict("records")
+        meta = {"title": f"mlsbrn-geo LoD1.2 buildings from {Path(str(self.run.get('image', ''))).name}"}
+        return build_cityjson(
+            list(b.geometry), b["height_m"].to_numpy(), b.crs, attrs, list(b["id"]), base, meta
+        )
+
+    def to_cityjson(
+        self, path: PathLike, overwrite: bool = False, dem: Optional[PathLike] = None
+    ) -> Dict[str, Any]:
+        """CityJSON 2.0 LoD1.2 solids (metric CRS); returns the validation report."""
+        from .export.cityjson import write_cityjson
+
+        t0 = time.perf_counter()
+        rep = write_cityjson(self.cityjson_document(dem), path, overwrite=overwrite)
+        self.run.setdefault("timings", {})["write_cityjson"] = time.perf_counter() - t0
+        return rep
+
+    def to_obj(self, path: PathLike, overwrite: bool = False, dem: Optional[PathLike] = None) -> None:
+        from .export.obj import write_obj
+
+        write_obj(self.cityjson_document(dem), path, overwrite=overwrite)
+
+
+def load_model(
+    model: Union[None, PathLike, Predictor],
+    providers: Optional[Sequence[str]] = None,
+    threads: Optional[int] = None,
+) -> Predictor:
+    """An :class:`OnnxModel` from a path (default model for ``None``); predictor objects pass through."""
+    if model is None:
+        return OnnxModel(default_model_path(), providers=providers, threads=threads)
+    if hasattr(model, "predict") and hasattr(model, "metadata"):
+        return model  # type: ignore[return-value]
+    return OnnxModel(model, providers=providers, threads=threads)
+
+
+def _angle_to_source_axes(sin_cos: Sequence[float], scale: Sequence[float]) -> float:
+    """A tile-axes direction (sin, cos) -> degrees in source image axes (tiles are scaled, not rotated)."""
+    s, c = float(sin_cos[0]), float(sin_cos[1])
+    return float(geometry.offset_angle_deg(np.array([c * scale[0], s * scale[1]])))
+
+
+def reconstruct(
+    image: Union[PathLike, RasterSource],
+    model: Union[None, PathLike, Predictor] = None,
+    *,
+    score_threshold: Optional[float] = None,
+    regularise: str = "right_angles",
+    tolerance_m: float = 1.0,
+    min_area_m2: float = 10.0,
+    footprint_source: str = "rofe",
+    angle_mode: str = "auto",
+    off_nadir_deg: Optional[float] = None,
+    sensor_azimuth_deg: Optional[float] = None,
+    bands: Optional[Sequence[int]] = None,
+    pixel_coords: bool = False,
+    out_crs: Any = None,
+    dem: Optional[PathLike] = None,
+    providers: Optional[Sequence[str]] = None,
+    threads: Optional[int] = None,
+    tile_overlap_px: Optional[int] = None,
+    progress: Optional[ProgressCallback] = None,
+    cancel: Optional[CancelToken] = None,
+) -> ReconstructionResult:
+    """Reconstruct LoD1 buildings (footprint, roof, offset, height) from one georeferenced image.
+
+    Args:
+        image: any GDAL raster path (or an open :class:`RasterSource`).
+        model: ``.onnx`` path, ``None`` for the embedded default, or a predictor object.
+        score_threshold: detection threshold (default: the model's).
+        regularise: one of ``right_angles``, ``right_angles_diagonals``, ``any_angle``, ``none``.
+        tolerance_m: simplification tolerance, metres. min_area_m2: smallest footprint kept, m2.
+        footprint_source: ``rofe`` (footprint mask) or ``roof_offset`` (roof shifted by -offset).
+        angle_mode: ``predicted`` (PBC), ``metadata`` (image metadata / overrides) or ``auto``
+            (metadata when complete, else predicted).
+        off_nadir_deg, sensor_azimuth_deg: view overrides (ground incidence; bearing ground->sensor).
+        bands: 1-based band numbers (three, or one replicated). pixel_coords: accept no georeference.
+        out_crs: output CRS (default: the image's). dem: DEM raster for CityJSON base elevations.
+        providers, threads: onnxruntime execution providers and thread count.
+        tile_overlap_px: tile overlap in model pixels (default: the model's ``max_building_px``).
+        progress, cancel: per-tile progress callback and cancellation token.
+    """
+    t_start = time.perf_counter()
+    if regularise not in METHODS:
+        raise InputError(f"regularise={regularise!r}: choose one of {', '.join(METHODS)}")
+    if angle_mode not in ANGLE_MODES:
+        raise InputError(f"angle_mode={angle_mode!r}: choose one of {', '.join(ANGLE_MODES)}")
+    if footprint_source not in FOOTPRINT_SOURCES:
+        raise InputError(
+            f"footprint_source={footprint_source!r}: choose one of {', '.join(FOOTPRINT_SOURCES)}"
+        )
+    if tolerance_m < 0 or min_area_m2 < 0:
+        raise InputError("tolerance_m and min_area_m2 must be >= 0")
+    if score_threshold is not None and not 0.0 <= score_threshold <= 1.0:
+        raise InputError(f"score_threshold={score_threshold}: give a value in [0, 1]")
+    predictor = load_model(model, providers, threads)
+    meta = predictor.metadata
+    own_source = not isinstance(image, RasterSource)
+    source = RasterSource(image, bands=bands, pixel_coords=pixel_coords) if own_source else image
+    try:
+        return _run(
+            source,
+            predictor,
+            meta,
+            t_start,
+            dict(
+                score_threshold=score_threshold,
+                regularise=regularise,
+                tolerance_m=tolerance_m,
+                min_area_m2=min_area_m2,
+                footprint_source=footprint_source,
+                angle_mode=angle_mode,
+                off_nadir_deg=off_nadir_deg,
+                sensor_azimuth_deg=sensor_azimuth_deg,
+                bands=bands,
+                pixel_coords=pixel_coords,
+                out_crs=str(out_crs) if out_crs is not None else None,
+                tile_overlap_px=tile_overlap_px,
+                threads=threads,
+                providers=list(providers or []),
+            ),
+            out_crs,
+            dem,
+            progress,
+            cancel,
+        )
+    finally:
+        if own_source:
+            source.close()
+
+
+def _run(
+    source: RasterSource,
+    predictor: Predictor,
+    meta: Any,
+    t_start: float,
+    params: Dict[str, Any],
+    out_crs: Any,
+    dem: Optional[PathLike],
+    progress: Optional[ProgressCallback],
+    cancel: Optional[CancelToken],
+) -> ReconstructionResult:
+    if source.gsd_m is not None:
+        scale = (meta.gsd_m / source.gsd_xy_m[0], meta.gsd_m / source.gsd_xy_m[1])
+    else:
+        scale = (1.0, 1.0)
+    if max(scale) > 64 or min(scale) < 1 / 64:
+        raise InputError(
+            f"image GSD {source.gsd_m:.3g} m is too far from the model's {meta.gsd_m} m "
+            "(more than 64x); resample the image or use a model trained at a closer GSD"
+        )
+    overlap = required_overlap(meta.max_building_px, meta.tile_size, params["tile_overlap_px"])
+    plan = plan_tiles(source.width, source.height, meta.tile_size, overlap, scale)
+    post = PostParams(
+        score_threshold=float(
+            params["score_threshold"] if params["score_threshold"] is not None else meta.score_threshold
+        ),
+        mask_threshold=float(meta.mask_threshold),
+        footprint_source=params["footprint_source"] if meta.module_on("rofe") else "roof_offset",
+    )
+    results: list[TileBuildings] = []
+    total = len(plan)
+    report(progress, 0, total, "tiles")
+    for job in plan:
+        check(cancel)
+        results.append(run_tile(source, predictor, job, post))
+        report(progress, job.index + 1, total, f"{sum(len(r) for r in results)} buildings")
+    check(cancel)
+    t_post = time.perf_counter()
+    merged = merge_tiles(results)
+
+    # ---- image angles: predicted (PBC, or from offsets + heights) and from metadata ----
+    src_gsd = source.gsd_m if source.gsd_m is not None else float(meta.gsd_m)
+    pred_view: Optional[ViewGeometry] = None
+    if meta.module_on("pbc"):
+        tan_t, sincos = image_angles(results)
+        if np.isfinite(tan_t) and np.all(np.isfinite(sincos)):
+            pred_view = ViewGeometry(
+                math.degrees(math.atan(max(tan_t, 0.0))), _angle_to_source_axes(sincos, plan.scale), src_gsd
+            )
+    if pred_view is None and len(merged["scores"]) and meta.module_on("height"):
+        on, ang = geometry.image_angles_from_offsets(
+            merged["offsets_model"], merged["heights"], float(meta.gsd_m)
+        )
+        if np.isfinite(on):
+            rad = math.radians(ang)
+            pred_view = ViewGeometry(
+                on, _angle_to_source_axes((math.sin(rad), math.cos(rad)), plan.scale), src_gsd
+            )
+    vm = source.view_metadata()
+    md_off = params["off_nadir_deg"] if params["off_nadir_deg"] is not None else vm.off_nadir_deg
+    md_az = (
+        params["sensor_azimuth_deg"] if params["sensor_azimuth_deg"] is not None else vm.sensor_azimuth_deg
+    )
+    md_view: Optional[ViewGeometry] = None
+    md_source = "arguments" if params["off_nadir_deg"] is not None else vm.source
+    if md_off is not None and (md_az is not None or vm.offset_angle_deg is not None):
+        if md_az is not None and source.crs is not None:
+            ang = float(geometry.offset_angle_from_sensor_azimuth(md_az, source.metric_transform))
+        elif vm.offset_angle_deg is not None:
+            ang = float(vm.offset_angle_deg)
+        else:  # pixel coordinates, north assumed up
+            ang = float(geometry.offset_angle_from_sensor_azimuth(md_az, (1, 0, 0, 0, -1, 0)))
+        md_view = ViewGeometry(float(md_off), ang, src_gsd)
+    mode = params["angle_mode"]
+    if mode == "metadata" and md_view is None:
+        raise InputError(
+            "angle_mode='metadata' but the image has no usable view metadata (IMD, DIMAP, tags or "
+            "IMAGE.view.json sidecar); pass off_nadir_deg and sensor_azimuth_deg (CLI: --off-nadir, --azimuth)"
+        )
+    if mode == "predicted" and pred_view is None:
+        raise InputError(
+            "angle_mode='predicted' but the model predicted no image angles (no buildings found?)"
+        )
+    if mode == "metadata" or (mode == "auto" and md_view is not None):
+        view, angle_source = md_view, "metadata"
+    elif pred_view is not None:
+        view, angle_source = pred_view, "predicted"
+    else:
+        view, angle_source = ViewGeometry(float("nan"), float("nan"), src_gsd), "none"
+
+    opts = BuildingOptions(
+        params["regularise"],
+        params["tolerance_m"],
+        params["min_area_m2"],
+        use_predicted_height=meta.module_on("height"),
+    )
+    buildings, roofs = assemble(merged, source, view, float(meta.gsd_m), opts, out_crs)
+    t_end = time.perf_counter()
+
+    def view_dict(v: Optional[ViewGeometry]) -> Optional[Dict[str, float]]:
+        if v is None:
+            return None
+        d = {"off_nadir_deg": v.off_nadir_deg, "offset_angle_deg": v.offset_angle_deg, "gsd_m": v.gsd_m}
+        if source.crs is not None and np.isfinite(v.offset_angle_deg):
+            d["sensor_azimuth_deg"] = v.sensor_azimuth_deg(source.metric_transform)
+        return d
+
+    check_ = None
+    if pred_view is not None and md_view is not None:
+        check_ = {
+            "offset_angle_diff_deg": float(
+                geometry.angle_diff_deg(pred_view.offset_angle_deg, md_view.offset_angle_deg)
+            ),
+            "off_nadir_diff_deg": abs(pred_view.off_nadir_deg - md_view.off_nadir_deg),
+        }
+    timings = {k: float(sum(r.timings.get(k, 0.0) for r in results)) for k in ("read", "model", "post")}
+    timings["post"] += t_end - t_post
+    timings["total"] = t_end - t_start
+    run = {
+        "software": f"mlsbrn-geo {__version__}",
+        "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
+        "image": str(source.path),
+        "image_size": [source.width, source.height],
+        "image_crs": source.crs.to_string() if source.crs else None,
+        "work_crs": source.work_crs.to_string() if source.work_crs else None,
+        "output_crs": buildings.crs.to_string() if buildings.crs else None,
+        "image_gsd_m": source.gsd_m,
+        "bands": list(source.bands),
+        "model": getattr(predictor, "path", None) and str(predictor.path),
+        "model_name": meta.model_name,
+        "model_version": meta.model_version,
+        "model_gsd_m": meta.gsd_m,
+        "tile_size": meta.tile_size,
+        "tile_overlap_px": overlap,
+        "tiles": len(plan),
+        "tiles_skipped": sum(r.skipped for r in results),
+        "buildings": len(buildings),
+        "angle_mode": mode,
+        "angle_source": angle_source,
+        "metadata_view_source": md_source if md_view is not None else None,
+        "view_used": view_dict(view),
+        "view_predicted": view_dict(pred_view),
+        "view_metadata": view_dict(md_view),
+        "angle_check": check_,
+        "parameters": {
+            **params,
+            "score_threshold": post.score_threshold,
+            "footprint_source": post.footprint_source,
+        },
+        "timings": timings,
+    }
+    return ReconstructionResult(
+        buildings,
+        roofs,
+        view,
+        angle_source,
+        run,
+        metric_crs=source.work_crs,
+        dem=dem,
+        tiles=[r.index for r in results],
+    )

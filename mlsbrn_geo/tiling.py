@@ -1,0 +1,408 @@
+"""Tile plan, serialisable tile jobs (window in, buildings out) and the seam merge.
+
+Tiles are ``tile_size`` model pixels square; in source pixels they are ``tile_size * scale`` wide, where
+``scale = model gsd / image gsd`` per axis (windows are resampled to the model GSD on read). Neighbouring
+tiles overlap by ``overlap`` model pixels, at least the biggest building plus its roof offset, so that
+every building lies whole inside at least one tile. Each tile owns a *core* (its share of the image,
+the cores partition the raster); a tile keeps the detections whose building-box centre lies in its
+core (plus a small margin) and that do not touch an inner tile edge; a greedy, score-ordered
+suppression across tiles then removes the duplicates that the margins let through. Each building
+therefore comes out once, from a tile that saw it whole.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, field
+from typing import Any, Dict, List, Optional, Sequence, Tuple
+
+import numpy as np
+import shapely
+from rasterio.windows import Window
+from shapely import wkb
+
+from .model import Predictor, TileDetections
+from .vectorize import masks_to_polygons, tile_to_source, translate
+
+#: Detections whose box comes this close (tile px) to an inner tile edge are dropped (seen cut).
+EDGE_MARGIN_PX = 1.5
+#: Centres within this margin (model px) outside the core are still kept (duplicates are suppressed).
+CORE_MARGIN_PX = 4.0
+
+
+@dataclass
+class TileJob:
+    """One tile: a window of the source raster and how it maps to the model input.
+
+    Attributes:
+        index: position in the plan.
+        window: ``(col_off, row_off, width, height)`` in source pixels (inside the raster).
+        out_shape: ``(h, w)`` model pixels the window is resampled to (padded to ``tile_size``).
+        scale: ``(sx, sy)`` source pixels per model pixel (``window.width / out_w``, ...).
+        core: ``(x0, y0, x1, y1)`` the part of the raster this tile owns, source pixels.
+        edges: ``(left, top, right, bottom)``: which tile sides are raster edges.
+        tile_size: model input side.
+    """
+
+    index: int
+    window: Tuple[int, int, int, int]
+    out_shape: Tuple[int, int]
+    scale: Tuple[float, float]
+    core: Tuple[float, float, float, float]
+    edges: Tuple[bool, bool, bool, bool]
+    tile_size: int
+
+    @property
+    def rio_window(self) -> Window:
+        return Window(*self.window)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> TileJob:
+        return cls(
+            index=int(d["index"]),
+            window=tuple(int(v) for v in d["window"]),
+            out_shape=tuple(int(v) for v in d["out_shape"]),
+            scale=tuple(float(v) for v in d["scale"]),
+            core=tuple(float(v) for v in d["core"]),
+            edges=tuple(bool(v) for v in d["edges"]),
+            tile_size=int(d["tile_size"]),
+        )
+
+
+@dataclass
+class TilePlan:
+    """All tile jobs covering a raster of ``width x height`` source pixels."""
+
+    width: int
+    height: int
+    tile_size: int
+    overlap: int
+    scale: Tuple[float, float]
+    jobs: List[TileJob] = field(default_factory=list)
+
+    def __len__(self) -> int:
+        return len(self.jobs)
+
+    def __iter__(self):
+        return iter(self.jobs)
+
+
+def _axis_starts(n_src: int, tile_src: int, stride_src: int) -> List[int]:
+    if n_src <= tile_src:
+        return [0]
+    count = int(math.ceil((n_src - tile_src) / stride_src)) + 1
+    return [i * stride_src for i in range(count)]
+
+
+def plan_tiles(
+    width: int, height: int, tile_size: int, overlap: int, scale: Tuple[float, float] = (1.0, 1.0)
+) -> TilePlan:
+    """Cover ``width x height`` source pixels with tiles of ``tile_size`` model pixels.
+
+    ``overlap`` is in model pixels and must be less than half the tile; ``scale`` is source pixels per
+    model pixel along x and y.
+    """
+    if tile_size < 16:
+        raise ValueError(f"tile_size {tile_size} too small")
+    if not 0 <= overlap <= tile_size // 2:
+        raise ValueError(
+            f"tile overlap {overlap} px must be between 0 and half the tile ({tile_size // 2} px); "
+            "use a model with bigger tiles or a smaller overlap"
+        )
+    sx, sy = float(scale[0]), float(scale[1])
+    tiles_src = (max(1, int(round(tile_size * sx))), max(1, int(round(tile_size * sy))))
+    strides_src = (
+        max(1, int(round((tile_size - overlap) * sx))),
+        max(1, int(round((tile_size - overlap) * sy))),
+    )
+    half = (tiles_src[0] - strides_src[0]) / 2.0, (tiles_src[1] - strides_src[1]) / 2.0
+    xs = _axis_starts(width, tiles_src[0], strides_src[0])
+    ys = _axis_starts(height, tiles_src[1], strides_src[1])
+    plan = TilePlan(width, height, tile_size, overlap, (sx, sy))
+    for j, y0 in enumerate(ys):
+        for i, x0 in enumerate(xs):
+            w = min(tiles_src[0], width - x0)
+            h = min(tiles_src[1], height - y0)
+            out_w = min(tile_size, max(1, int(round(w / sx))))
+            out_h = min(tile_size, max(1, int(round(h / sy))))
+            cx0 = 0.0 if i == 0 else x0 + half[0]
+            cy0 = 0.0 if j == 0 else y0 + half[1]
+            cx1 = float(width) if i == len(xs) - 1 else xs[i + 1] + half[0]
+            cy1 = float(height) if j == len(ys) - 1 else ys[j + 1] + half[1]
+            plan.jobs.append(
+                TileJob(
+                    index=len(plan.jobs),
+                    window=(x0, y0, w, h),
+                    out_shape=(out_h, out_w),
+                    scale=(w / out_w, h / out_h),
+                    core=(cx0, cy0, cx1, cy1),
+                    edges=(x0 == 0, y0 == 0, x0 + w >= width, y0 + h >= height),
+                    tile_size=tile_size,
+                )
+            )
+    return plan
+
+
+# ----------------------------------------------------------------------------------------------------
+# Tile results
+# ----------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class TileBuildings:
+    """Buildings found by one tile job, in **source pixels** (serialisable with :meth:`to_dict`).
+
+    Attributes:
+        footprints, roofs: shapely Polygons (source pixels).
+        scores: ``[N]``; heights: ``[N]`` predicted metres.
+        offsets_model: ``[N, 2]`` roof - footprint in model pixels (model GSD, used for heights).
+        offsets_src: ``[N, 2]`` the same in source pixels.
+        off_nadir_tan, offset_angle_sincos: the tile's PBC prediction (tile axes); ``n_detections``
+            is the tile's detection count (its weight for the image-level angles).
+    """
+
+    index: int
+    footprints: List[Any] = field(default_factory=list)
+    roofs: List[Any] = field(default_factory=list)
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    heights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    offsets_model: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    offsets_src: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    off_nadir_tan: float = float("nan")
+    offset_angle_sincos: Tuple[float, float] = (float("nan"), float("nan"))
+    n_detections: int = 0
+    skipped: bool = False
+    timings: Dict[str, float] = field(default_factory=dict)
+
+    def __len__(self) -> int:
+        return len(self.footprints)
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {
+            "index": self.index,
+            "footprints": [wkb.dumps(g, hex=True) for g in self.footprints],
+            "roofs": [wkb.dumps(g, hex=True) for g in self.roofs],
+            "scores": self.scores.tolist(),
+            "heights": self.heights.tolist(),
+            "offsets_model": self.offsets_model.tolist(),
+            "offsets_src": self.offsets_src.tolist(),
+            "off_nadir_tan": self.off_nadir_tan,
+            "offset_angle_sincos": list(self.offset_angle_sincos),
+            "n_detections": self.n_detections,
+            "skipped": self.skipped,
+            "timings": dict(self.timings),
+        }
+
+    @classmethod
+    def from_dict(cls, d: Dict[str, Any]) -> TileBuildings:
+        return cls(
+            index=int(d["index"]),
+            footprints=[wkb.loads(h, hex=True) for h in d["footprints"]],
+            roofs=[wkb.loads(h, hex=True) for h in d["roofs"]],
+            scores=np.asarray(d["scores"], dtype=np.float64),
+            heights=np.asarray(d["heights"], dtype=np.float64),
+            offsets_model=np.asarray(d["offsets_model"], dtype=np.float64).reshape(-1, 2),
+            offsets_src=np.asarray(d["offsets_src"], dtype=np.float64).reshape(-1, 2),
+            off_nadir_tan=float(d["off_nadir_tan"]),
+            offset_angle_sincos=tuple(d["offset_angle_sincos"]),
+            n_detections=int(d["n_detections"]),
+            skipped=bool(d["skipped"]),
+            timings=dict(d.get("timings", {})),
+        )
+
+
+@dataclass
+class PostParams:
+    """Per-tile post-processing parameters."""
+
+    score_threshold: float = 0.5
+    mask_threshold: float = 0.5
+    footprint_source: str = "rofe"  # "rofe" | "roof_offset"
+    max_nodata_fraction: float = 0.5
+
+
+def run_tile(source: Any, model: Predictor, job: TileJob, params: PostParams) -> TileBuildings:
+    """Read a tile, run the model, keep the detections this tile owns, vectorise them (source pixels)."""
+    import time
+
+    t0 = time.perf_counter()
+    out_h, out_w = job.out_shape
+    rgb, valid = source.read(job.rio_window, out_shape=(out_h, out_w))
+    res = TileBuildings(index=job.index)
+    if not valid.any():
+        res.skipped = True
+        res.timings = {"read": time.perf_counter() - t0, "model": 0.0, "post": 0.0}
+        return res
+    ts = job.tile_size
+    if (out_h, out_w) != (ts, ts):
+        img = np.zeros((3, ts, ts), dtype=np.float32)
+        img[:, :out_h, :out_w] = rgb
+        vmask = np.zeros((ts, ts), dtype=bool)
+        vmask[:out_h, :out_w] = valid
+    else:
+        img, vmask = rgb, valid
+    t1 = time.perf_counter()
+    det = model.predict(img, job)
+    t2 = time.perf_counter()
+    res.off_nadir_tan = float(det.off_nadir_tan)
+    res.offset_angle_sincos = (float(det.offset_angle_sincos[0]), float(det.offset_angle_sincos[1]))
+    det = _filter(det, job, vmask, params)
+    res.n_detections = len(det)
+    if len(det):
+        _vectorise(det, job, params, res)
+    res.timings = {"read": t1 - t0, "model": t2 - t1, "post": time.perf_counter() - t2}
+    return res
+
+
+def _filter(det: TileDetections, job: TileJob, vmask: np.ndarray, params: PostParams) -> TileDetections:
+    if len(det) == 0:
+        return det
+    keep = det.scores >= params.score_threshold
+    b = det.boxes.astype(np.float64)
+    out_h, out_w = job.out_shape
+    left, top, right, bottom = job.edges
+    m = EDGE_MARGIN_PX
+    if not left:
+        keep &= b[:, 0] > m
+    if not top:
+        keep &= b[:, 1] > m
+    if not right:
+        keep &= b[:, 2] < out_w - m
+    if not bottom:
+        keep &= b[:, 3] < out_h - m
+    sx, sy = job.scale
+    cx = job.window[0] + 0.5 * (b[:, 0] + b[:, 2]) * sx
+    cy = job.window[1] + 0.5 * (b[:, 1] + b[:, 3]) * sy
+    x0, y0, x1, y1 = job.core
+    keep &= (cx >= x0 - CORE_MARGIN_PX * sx) & (cx < x1 + CORE_MARGIN_PX * sx)
+    keep &= (cy >= y0 - CORE_MARGIN_PX * sy) & (cy < y1 + CORE_MARGIN_PX * sy)
+    keep &= (b[:, 2] > b[:, 0]) & (b[:, 3] > b[:, 1])
+    idx = np.flatnonzero(keep)
+    if idx.size and params.max_nodata_fraction < 1.0 and not vmask.all():
+        ok = []
+        for k in idx:
+            x1b, y1b, x2b, y2b = b[k]
+            c0, r0 = max(0, int(x1b)), max(0, int(y1b))
+            c1, r1 = max(c0 + 1, int(math.ceil(x2b))), max(r0 + 1, int(math.ceil(y2b)))
+            crop = vmask[r0:r1, c0:c1]
+            ok.append(crop.size > 0 and (1.0 - crop.mean()) <= params.max_nodata_fraction)
+        idx = idx[np.asarray(ok, dtype=bool)]
+    return det.select(idx)
+
+
+def _vectorise(det: TileDetections, job: TileJob, params: PostParams, res: TileBuildings) -> None:
+    roofs = masks_to_polygons(det.roof_masks, det.boxes, params.mask_threshold)
+    if params.footprint_source == "rofe":
+        feet = masks_to_polygons(det.footprint_masks, det.boxes, params.mask_threshold)
+    elif params.footprint_source == "roof_offset":
+        feet = list(translate(roofs, -det.offsets.astype(np.float64)))
+    else:
+        raise ValueError(f"footprint_source {params.footprint_source!r}: use 'rofe' or 'roof_offset'")
+    ok = [k for k in range(len(det)) if feet[k] is not None and roofs[k] is not None]
+    if not ok:
+        return
+    sx, sy = job.scale
+    col, row = job.window[0], job.window[1]
+    res.footprints = list(tile_to_source([feet[k] for k in ok], col, row, sx, sy))
+    res.roofs = list(tile_to_source([roofs[k] for k in ok], col, row, sx, sy))
+    res.scores = det.scores[ok].astype(np.float64)
+    res.heights = det.heights[ok].astype(np.float64)
+    res.offsets_model = det.offsets[ok].astype(np.float64)
+    res.offsets_src = res.offsets_model * np.array([sx, sy])
+
+
+# ----------------------------------------------------------------------------------------------------
+# Seam merge
+# ----------------------------------------------------------------------------------------------------
+
+
+def merge_tiles(
+    results: Sequence[TileBuildings], iou_threshold: float = 0.3, ios_threshold: float = 0.6
+) -> Dict:
+    """Concatenate tile results and suppress cross-tile duplicates (greedy by score).
+
+    A building is a duplicate of a higher-scored kept one when their footprints overlap with IoU above
+    ``iou_threshold`` or when the intersection covers ``ios_threshold`` of the smaller one. Returns a
+    dict of arrays/lists (footprints, roofs, scores, heights, offsets_model, offsets_src, tile).
+    """
+    feet, roofs, scores, heights, om, osrc, tile = [], [], [], [], [], [], []
+    for r in results:
+        if not len(r):
+            continue
+        feet.extend(r.footprints)
+        roofs.extend(r.roofs)
+        scores.append(r.scores)
+        heights.append(r.heights)
+        om.append(r.offsets_model)
+        osrc.append(r.offsets_src)
+        tile.append(np.full(len(r), r.index))
+    if not feet:
+        z = np.zeros(0)
+        return {
+            "footprints": [],
+            "roofs": [],
+            "scores": z,
+            "heights": z,
+            "offsets_model": np.zeros((0, 2)),
+            "offsets_src": np.zeros((0, 2)),
+            "tile": np.zeros(0, dtype=int),
+        }
+    scores_a = np.concatenate(scores)
+    fa = np.asarray(feet, dtype=object)
+    order = np.argsort(-scores_a, kind="stable")
+    tree = shapely.STRtree(fa)
+    areas = shapely.area(fa)
+    suppressed = np.zeros(len(fa), dtype=bool)
+    tiles_a = np.concatenate(tile)
+    keep = []
+    for i in order:
+        if suppressed[i]:
+            continue
+        keep.append(i)
+        cand = tree.query(fa[i])
+        cand = cand[(cand != i) & ~suppressed[cand] & (tiles_a[cand] != tiles_a[i])]
+        if cand.size == 0:
+            continue
+        inter = shapely.area(shapely.intersection(fa[i], fa[cand]))
+        union = areas[i] + areas[cand] - inter
+        iou = inter / np.maximum(union, 1e-12)
+        ios = inter / np.maximum(np.minimum(areas[i], areas[cand]), 1e-12)
+        suppressed[cand[(iou > iou_threshold) | (ios > ios_threshold)]] = True
+    keep_a = np.asarray(sorted(keep), dtype=int)
+    return {
+        "footprints": [feet[k] for k in keep_a],
+        "roofs": [roofs[k] for k in keep_a],
+        "scores": scores_a[keep_a],
+        "heights": np.concatenate(heights)[keep_a],
+        "offsets_model": np.concatenate(om)[keep_a],
+        "offsets_src": np.concatenate(osrc)[keep_a],
+        "tile": tiles_a[keep_a],
+    }
+
+
+def image_angles(results: Sequence[TileBuildings]) -> Tuple[float, Tuple[float, float]]:
+    """Image-level PBC prediction: tile predictions averaged, weighted by detections per tile."""
+    tans, sc, w = [], [], []
+    for r in results:
+        if r.skipped or not np.isfinite(r.off_nadir_tan):
+            continue
+        tans.append(r.off_nadir_tan)
+        sc.append(r.offset_angle_sincos)
+        w.append(max(r.n_detections, 0))
+    if not tans:
+        return float("nan"), (float("nan"), float("nan"))
+    wa = np.asarray(w, dtype=np.float64)
+    if wa.sum() <= 0:
+        wa = np.ones_like(wa)
+    t = float(np.average(tans, weights=wa))
+    s = np.average(np.asarray(sc, dtype=np.float64), axis=0, weights=wa)
+    return t, (float(s[0]), float(s[1]))
+
+
+def required_overlap(max_building_px: int, tile_size: int, requested: Optional[int] = None) -> int:
+    """The overlap (model px): the requested one, else the model's biggest building, capped at half a tile."""
+    ov = int(requested) if requested is not None else int(max_building_px)
+    return max(0, min(ov, tile_size // 2))

@@ -1,0 +1,127 @@
+"""Masks to polygons: building-box-frame probabilities -> polygons in tile pixels -> source pixels -> map.
+
+A mask ``[M, M]`` covers the building box ``x1, y1, x2, y2`` (tile pixels): cell ``(i, j)`` covers
+``[x1 + j*w/M, x1 + (j+1)*w/M] x [y1 + i*h/M, ...]``. It is resampled bilinearly (pixel-centre aligned)
+to a grid of about half a tile pixel, thresholded, and traced along pixel edges
+(``rasterio.features.shapes``), so that polygons follow the 0.5 iso-line to a fraction of a pixel.
+The largest connected part is kept with its holes; a light Douglas-Peucker pass removes the stair steps.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+import shapely
+from affine import Affine
+from rasterio import features
+from shapely.geometry import Polygon, shape
+
+#: Grid cells per tile pixel used when tracing masks.
+TRACE_UPSAMPLE = 2
+
+
+def mask_to_polygon(
+    prob: np.ndarray,
+    box: Sequence[float],
+    threshold: float = 0.5,
+    upsample: int = TRACE_UPSAMPLE,
+    min_hole_px: float = 4.0,
+) -> Optional[Polygon]:
+    """Largest polygon (with holes) of ``prob >= threshold`` in tile pixels; ``None`` when empty."""
+    x1, y1, x2, y2 = (float(v) for v in box)
+    bw, bh = x2 - x1, y2 - y1
+    if not (bw > 0 and bh > 0) or prob.size == 0:
+        return None
+    nw = max(2, int(math.ceil(bw * upsample)))
+    nh = max(2, int(math.ceil(bh * upsample)))
+    grid = cv2.resize(np.asarray(prob, dtype=np.float32), (nw, nh), interpolation=cv2.INTER_LINEAR)
+    binary = (grid >= threshold).astype(np.uint8)
+    if not binary.any():
+        return None
+    tr = Affine(bw / nw, 0.0, x1, 0.0, bh / nh, y1)
+    best, best_area = None, 0.0
+    for geom, val in features.shapes(binary, mask=binary.astype(bool), transform=tr, connectivity=4):
+        if val != 1:
+            continue
+        poly = shape(geom)
+        a = poly.area
+        if a > best_area:
+            best, best_area = poly, a
+    if best is None:
+        return None
+    holes = [r for r in best.interiors if Polygon(r).area >= min_hole_px]
+    poly = Polygon(best.exterior, holes)
+    cell = max(bw / nw, bh / nh)
+    poly = poly.simplify(0.5 * cell, preserve_topology=True)
+    if not poly.is_valid:
+        poly = poly.buffer(0)
+        if poly.geom_type == "MultiPolygon":
+            poly = max(poly.geoms, key=lambda g: g.area)
+    if poly.is_empty or poly.geom_type != "Polygon":
+        return None
+    return poly
+
+
+def masks_to_polygons(
+    masks: np.ndarray, boxes: np.ndarray, threshold: float = 0.5, upsample: int = TRACE_UPSAMPLE
+) -> list:
+    """:func:`mask_to_polygon` for ``[K, M, M]`` masks and ``[K, 4]`` boxes (``None`` where empty)."""
+    return [mask_to_polygon(m, b, threshold, upsample) for m, b in zip(masks, boxes)]
+
+
+def tile_to_source(
+    geoms: Sequence, col_off: float, row_off: float, scale_x: float, scale_y: float
+) -> np.ndarray:
+    """Tile pixels -> source pixels: ``x_src = col_off + x * scale_x`` (vectorised, exact)."""
+    arr = np.asarray(geoms, dtype=object)
+
+    def f(c: np.ndarray) -> np.ndarray:
+        return np.column_stack([col_off + c[:, 0] * scale_x, row_off + c[:, 1] * scale_y])
+
+    return shapely.transform(arr, f)
+
+
+def pixel_to_map(geoms: Sequence, transform: Affine) -> np.ndarray:
+    """Source pixels -> map coordinates through the raster's affine transform (vectorised, exact)."""
+    a, b, c, d, e, f_ = transform.a, transform.b, transform.c, transform.d, transform.e, transform.f
+
+    def f(xy: np.ndarray) -> np.ndarray:
+        return np.column_stack([a * xy[:, 0] + b * xy[:, 1] + c, d * xy[:, 0] + e * xy[:, 1] + f_])
+
+    return shapely.transform(np.asarray(geoms, dtype=object), f)
+
+
+def reproject(geoms: Sequence, src_crs: object, dst_crs: object) -> np.ndarray:
+    """Reproject geometries between CRSs with pyproj (``always_xy``)."""
+    from pyproj import Transformer
+
+    tr = Transformer.from_crs(_wkt(src_crs), _wkt(dst_crs), always_xy=True)
+
+    def f(xy: np.ndarray) -> np.ndarray:
+        x, y = tr.transform(xy[:, 0], xy[:, 1])
+        return np.column_stack([x, y])
+
+    return shapely.transform(np.asarray(geoms, dtype=object), f)
+
+
+def translate(geoms: Sequence, dxdy: np.ndarray) -> np.ndarray:
+    """Translate each geometry by its own (dx, dy)."""
+    out = []
+    for g, (dx, dy) in zip(geoms, np.asarray(dxdy, dtype=np.float64).reshape(-1, 2)):
+        out.append(
+            None if g is None else shapely.transform(g, lambda c, dx=dx, dy=dy: c + np.array([dx, dy]))
+        )
+    return np.asarray(out, dtype=object)
+
+
+def _wkt(crs: object) -> str:
+    return crs.to_wkt() if hasattr(crs, "to_wkt") else str(crs)
+
+
+def box_of(geoms: Sequence) -> Tuple[np.ndarray, np.ndarray]:
+    """Bounds ``[N, 4]`` of geometries and a validity flag."""
+    b = shapely.bounds(np.asarray(geoms, dtype=object))
+    return b, np.isfinite(b).all(axis=1)

@@ -1,0 +1,151 @@
+"""Georeferencing end to end: ground-truth masks through the real post-processing reproduce the truth.
+
+The oracle (see ``_scenes.py``) produces the same per-tile record as the ONNX runner, so these tests run
+the exact code path of ``reconstruct``: windows resampled to the model GSD, tile pixels -> source pixels
+-> map CRS, seam merge, regularisation, heights and angles.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from _scenes import Oracle, match_ious, write_scene
+
+from mlsbrn_geo import geometry
+from mlsbrn_geo.api import reconstruct
+from mlsbrn_geo.errors import Cancelled, InputError
+from mlsbrn_geo.progress import CancelToken
+
+VARIANTS = {
+    "utm_rgb8_same_gsd": dict(crs="EPSG:32650", gsd_m=0.5),
+    "utm_finer_gsd": dict(crs="EPSG:32650", gsd_m=0.3, size=600),
+    "utm_coarser_gsd": dict(crs="EPSG:32633", gsd_m=0.8, building_m=(24.0, 34.0)),
+    "geographic_wgs84": dict(crs="EPSG:4326", gsd_m=0.6),
+    "uint16_single_band": dict(crs="EPSG:32650", gsd_m=0.4, dtype="uint16", bands=1),
+    "float32_rgb": dict(crs="EPSG:3067", gsd_m=0.5, dtype="float32"),
+}
+
+
+def _check(res, truth, iou_min=0.95, h_tol=0.1):
+    b = res.buildings
+    assert len(b) == len(truth.footprints_px)
+    ious = match_ious(b.geometry, truth.footprints_map(), b.crs, res.metric_crs, truth.crs)
+    assert ious.min() > iou_min, ious
+    # heights: match each truth building to its prediction by IoU, then compare
+    tm = truth.footprints_map()
+    pb = b.to_crs(truth.crs).geometry if b.crs is not None else b.geometry
+    for g, h in zip(tm, truth.heights):
+        k = int(np.argmax([g.intersection(p).area for p in pb]))
+        assert abs(b["height_m"].iloc[k] - h) < h_tol
+        assert abs(b["height_geom_m"].iloc[k] - h) < h_tol
+
+
+@pytest.mark.parametrize("name", list(VARIANTS))
+def test_truth_reproduced_in_map_coordinates(tmp_path, name):
+    truth = write_scene(tmp_path / f"{name}.tif", **VARIANTS[name])
+    res = reconstruct(truth.path, Oracle(truth), tolerance_m=0.5, min_area_m2=1.0)
+    assert res.buildings.crs == truth.crs
+    assert res.angle_source == "metadata"
+    _check(res, truth)
+    # the view read from the tags agrees with the predicted one
+    assert res.run["angle_check"]["offset_angle_diff_deg"] < 1.0
+    assert abs(res.run["view_used"]["sensor_azimuth_deg"] - truth.sensor_azimuth_deg) < 0.5
+    assert res.roofs["id"].tolist() == res.buildings["id"].tolist()
+
+
+def test_out_crs_and_roof_offset_footprints(tmp_path):
+    truth = write_scene(tmp_path / "a.tif", crs="EPSG:4326", gsd_m=0.5, seed=3)
+    res = reconstruct(truth.path, Oracle(truth), footprint_source="roof_offset", out_crs="EPSG:3857")
+    assert res.buildings.crs.to_epsg() == 3857
+    _check(res, truth)
+
+
+def test_predicted_angles_without_metadata(tmp_path):
+    truth = write_scene(tmp_path / "a.tif", tags=False, off_nadir_deg=28.0, sensor_azimuth_deg=120.0, seed=5)
+    res = reconstruct(truth.path, Oracle(truth))
+    assert res.angle_source == "predicted"
+    assert abs(res.view.off_nadir_deg - 28.0) < 0.5
+    expect = float(geometry.offset_angle_from_sensor_azimuth(120.0, tuple(truth.transform)[:6]))
+    assert geometry.angle_diff_deg(res.view.offset_angle_deg, expect) < 1.0
+    _check(res, truth)
+    with pytest.raises(InputError, match="view metadata"):
+        reconstruct(truth.path, Oracle(truth), angle_mode="metadata")
+    # overrides replace metadata
+    res2 = reconstruct(
+        truth.path, Oracle(truth), angle_mode="metadata", off_nadir_deg=28.0, sensor_azimuth_deg=120.0
+    )
+    assert res2.angle_source == "metadata" and res2.run["metadata_view_source"] == "arguments"
+    _check(res2, truth)
+
+
+def test_geometric_height_when_model_has_no_height_head(tmp_path):
+    truth = write_scene(tmp_path / "a.tif", seed=2)
+    mods = {"roof_mask": True, "offset": True, "rofe": True, "height": False, "pbc": False}
+    res = reconstruct(truth.path, Oracle(truth, modules=mods), angle_mode="metadata")
+    assert res.buildings["height_pred_m"].isna().all()
+    _check(res, truth)
+
+
+def test_holes_kept(tmp_path):
+    from shapely.geometry import Polygon, box
+
+    court = Polygon(box(100, 100, 180, 170).exterior, [box(125, 120, 155, 150).exterior])
+    truth = write_scene(tmp_path / "a.tif", footprints_px=[court], heights=[15.0])
+    res = reconstruct(truth.path, Oracle(truth), regularise="right_angles", tolerance_m=0.3)
+    g = res.buildings.geometry.iloc[0]
+    assert len(g.interiors) == 1
+    _check(res, truth)
+
+
+def test_nodata_tiles_skipped_and_buildings_over_nodata_dropped(tmp_path):
+    from shapely.geometry import box
+
+    feet = [box(40, 40, 90, 90), box(300, 300, 350, 350)]
+    truth = write_scene(
+        tmp_path / "a.tif",
+        size=512,
+        footprints_px=feet,
+        heights=[10.0, 10.0],
+        nodata_rect=(256, 256, 512, 512),
+    )
+    oracle = Oracle(truth, tile_size=128, max_building_px=48)
+    res = reconstruct(truth.path, oracle)
+    assert len(res.buildings) == 1
+    assert res.run["tiles_skipped"] >= 1
+    assert oracle.calls < res.run["tiles"]
+
+
+def test_progress_and_cancel(tmp_path):
+    truth = write_scene(tmp_path / "a.tif", size=512)
+    calls = []
+    res = reconstruct(
+        truth.path,
+        Oracle(truth, tile_size=128, max_building_px=64),
+        progress=lambda d, t, m: calls.append((d, t)),
+    )
+    assert calls[0] == (0, res.run["tiles"]) and calls[-1] == (res.run["tiles"], res.run["tiles"])
+    assert len(calls) == res.run["tiles"] + 1
+    token = CancelToken()
+
+    def cancel_after_two(done, total, msg):
+        if done >= 2:
+            token.cancel()
+
+    oracle = Oracle(truth, tile_size=128, max_building_px=64)
+    with pytest.raises(Cancelled):
+        reconstruct(truth.path, oracle, progress=cancel_after_two, cancel=token)
+    assert oracle.calls == 2
+
+
+def test_pixel_coords_consent(tmp_path):
+    truth = write_scene(tmp_path / "a.tif", crs=None)
+    with pytest.raises(InputError, match="pixel"):
+        reconstruct(truth.path, Oracle(truth))
+    res = reconstruct(truth.path, Oracle(truth), pixel_coords=True)
+    assert res.buildings.crs is None
+    ious = match_ious(res.buildings.geometry, truth.footprints_px, None, None)
+    assert ious.min() > 0.95
+    assert np.allclose(np.sort(res.buildings["height_m"]), np.sort(truth.heights), atol=0.1)
+    assert math.isfinite(res.view.off_nadir_deg)
