@@ -53,7 +53,9 @@ def dominant_angle(coords: np.ndarray, step_deg: float = 90.0) -> float:
     return float(np.degrees(np.angle(z) / k)) % step_deg
 
 
-def _snap_ring(coords: np.ndarray, base_deg: float, step_deg: float) -> Optional[np.ndarray]:
+def _snap_ring(
+    coords: np.ndarray, base_deg: float, step_deg: float, min_edge: float = 0.0
+) -> Optional[np.ndarray]:
     """Snap a closed ring's edges to directions ``base + n * step`` and intersect consecutive lines."""
     pts = coords[:-1]
     n = len(pts)
@@ -80,6 +82,26 @@ def _snap_ring(coords: np.ndarray, base_deg: float, step_deg: float) -> Optional
     if len(groups) > 1 and groups[0][0] == groups[-1][0]:
         first = groups.pop(0)
         groups[-1][1].extend(first[1])
+
+    # Drop short groups (zig-zags the simplification left), merging their neighbours, shortest first.
+    def glen(g: Tuple[int, List[int]]) -> float:
+        return float(length[g[1]].sum())
+
+    while len(groups) > 4:
+        k = min(range(len(groups)), key=lambda i: glen(groups[i]))
+        if glen(groups[k]) >= min_edge:
+            break
+        groups.pop(k)
+        m = len(groups)
+        a, b = (k - 1) % m, k % m
+        if groups[a][0] == groups[b][0] and a != b:
+            merged = (groups[a][0], groups[a][1] + groups[b][1])
+            if b == 0:
+                groups[a] = merged
+                groups.pop(0)
+            else:
+                groups[a] = merged
+                groups.pop(b)
     if len(groups) < 3:
         return None
     lines = []
@@ -105,15 +127,15 @@ def _snap_ring(coords: np.ndarray, base_deg: float, step_deg: float) -> Optional
     return np.asarray(out)
 
 
-def _regularise_one(poly: Polygon, step_deg: float) -> Optional[Polygon]:
+def _regularise_one(poly: Polygon, step_deg: float, min_edge: float = 0.0) -> Optional[Polygon]:
     ext = np.asarray(poly.exterior.coords)
     base = dominant_angle(ext, 90.0)
-    shell = _snap_ring(ext, base, step_deg)
+    shell = _snap_ring(ext, base, step_deg, min_edge)
     if shell is None:
         return None
     holes = []
     for ring in poly.interiors:
-        h = _snap_ring(np.asarray(ring.coords), base, step_deg)
+        h = _snap_ring(np.asarray(ring.coords), base, step_deg, min_edge)
         if h is not None and LinearRing(h).is_valid:
             holes.append(h)
     out = Polygon(shell, holes)
@@ -156,7 +178,7 @@ def regularise(
                     status[i] = STATUS_FAILED
                     out[i] = geoms[i]
                     continue
-                r = _regularise_one(g, step)
+                r = _regularise_one(g, step, min_edge=1.5 * tolerance_m)
                 if r is None:
                     status[i] = STATUS_FAILED
                     out[i] = geoms[i]

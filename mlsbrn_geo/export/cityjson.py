@@ -147,9 +147,10 @@ def sample_dem(dem: PathLike, points_xy: np.ndarray, crs: Any) -> np.ndarray:
             if val is np.ma.masked or (nodata is not None and val == nodata):
                 continue
             out[i] = float(val)
-        rows, cols = ds.index(pts[:, 0], pts[:, 1])
-        inside = (np.asarray(rows) >= 0) & (np.asarray(rows) < ds.height) & (np.asarray(cols) >= 0)
-        inside &= np.asarray(cols) < ds.width
+        inv = ~ds.transform
+        cols = inv.a * pts[:, 0] + inv.b * pts[:, 1] + inv.c
+        rows = inv.d * pts[:, 0] + inv.e * pts[:, 1] + inv.f
+        inside = (rows >= 0) & (rows < ds.height) & (cols >= 0) & (cols < ds.width)
         out[~inside] = np.nan
         return out
 

@@ -1,0 +1,121 @@
+"""Tile plan, serialisable jobs and the seam merge (each building once and whole)."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import shapely
+from _scenes import Oracle, match_ious, write_scene
+from shapely.geometry import box
+
+from mlsbrn_geo.api import reconstruct
+from mlsbrn_geo.raster import RasterSource
+from mlsbrn_geo.tiling import PostParams, TileBuildings, TileJob, merge_tiles, plan_tiles, run_tile
+
+
+@pytest.mark.parametrize(
+    "w,h,tile,ov,scale",
+    [
+        (1000, 700, 128, 48, (1.0, 1.0)),
+        (300, 300, 256, 64, (2.0, 2.0)),
+        (513, 129, 64, 16, (0.5, 0.75)),
+        (50, 40, 128, 32, (1.0, 1.0)),
+    ],
+)
+def test_plan_covers_and_cores_partition(w, h, tile, ov, scale):
+    plan = plan_tiles(w, h, tile, ov, scale)
+    cover = shapely.union_all(
+        [box(j.window[0], j.window[1], j.window[0] + j.window[2], j.window[1] + j.window[3]) for j in plan]
+    )
+    assert cover.equals(box(0, 0, w, h))
+    cores = [box(*j.core) for j in plan]
+    assert abs(sum(c.area for c in cores) - w * h) < 1e-6
+    assert shapely.union_all(cores).equals(box(0, 0, w, h))
+    for j in plan:
+        x0, y0, ww, hh = j.window
+        assert 0 <= x0 and x0 + ww <= w and 0 <= y0 and y0 + hh <= h
+        assert j.out_shape[0] <= tile and j.out_shape[1] <= tile
+        # core lies inside the window, at least overlap/2 model px from inner edges
+        cx0, cy0, cx1, cy1 = j.core
+        assert x0 <= cx0 < cx1 <= x0 + ww and y0 <= cy0 < cy1 <= y0 + hh
+        if not j.edges[0]:
+            assert cx0 - x0 >= ov / 2 * scale[0] - 1
+        if not j.edges[2]:
+            assert x0 + ww - cx1 >= ov / 2 * scale[0] - 1
+
+
+def test_plan_rejects_overlap_too_big():
+    with pytest.raises(ValueError, match="half the tile"):
+        plan_tiles(500, 500, 128, 100)
+
+
+def test_jobs_and_results_serialise(tmp_path):
+    truth = write_scene(tmp_path / "a.tif", size=300, n=3)
+    plan = plan_tiles(300, 300, 128, 48)
+    oracle = Oracle(truth, tile_size=128, max_building_px=48)
+    with RasterSource(truth.path) as src:
+        for job in plan:
+            job2 = TileJob.from_dict(json.loads(json.dumps(job.to_dict())))
+            assert job2 == job
+            r = run_tile(src, oracle, job2, PostParams())
+            r2 = TileBuildings.from_dict(json.loads(json.dumps(r.to_dict())))
+            assert len(r2) == len(r)
+            for a, b in zip(r.footprints, r2.footprints):
+                assert a.equals(b)
+            assert np.allclose(r.heights, r2.heights)
+
+
+POSITIONS = (
+    [(x, 150) for x in range(56, 136, 4)]
+    + [(150, y) for y in range(60, 136, 8)]
+    + [(d, d) for d in range(64, 132, 6)]
+)
+
+
+@pytest.mark.parametrize("x,y", POSITIONS)
+def test_building_straddling_seams_comes_out_once_and_whole(tmp_path, x, y):
+    # tile 128 px, overlap 48: tile edges at 80 / 128, core boundary at 104 (both axes)
+    foot = box(x, y, x + 30, y + 22)
+    truth = write_scene(
+        tmp_path / "a.tif", size=256, footprints_px=[foot], heights=[10.0], off_nadir_deg=20.0
+    )
+    res = reconstruct(truth.path, Oracle(truth, tile_size=128, max_building_px=48), min_area_m2=1.0)
+    assert res.run["tiles"] == 9
+    assert len(res.buildings) == 1
+    iou = match_ious(res.buildings.geometry, truth.footprints_map(), res.buildings.crs, res.metric_crs)
+    assert iou[0] > 0.95
+    assert abs(res.buildings["height_m"].iloc[0] - 10.0) < 0.1
+
+
+def test_many_buildings_across_seams(tmp_path):
+    truth = write_scene(tmp_path / "a.tif", size=700, n=40, building_m=(12.0, 20.0), seed=11)
+    res = reconstruct(truth.path, Oracle(truth, tile_size=128, max_building_px=64), min_area_m2=1.0)
+    assert len(res.buildings) == len(truth.footprints_px)
+    ious = match_ious(res.buildings.geometry, truth.footprints_map(), res.buildings.crs, res.metric_crs)
+    assert ious.min() > 0.95
+
+
+def test_merge_suppresses_cross_tile_duplicates_only():
+    a = TileBuildings(
+        index=0,
+        footprints=[box(0, 0, 10, 10), box(11, 0, 20, 10)],
+        roofs=[box(0, 0, 10, 10)] * 2,
+        scores=np.array([0.9, 0.8]),
+        heights=np.array([5.0, 6.0]),
+        offsets_model=np.zeros((2, 2)),
+        offsets_src=np.zeros((2, 2)),
+    )
+    b = TileBuildings(
+        index=1,
+        footprints=[box(0.5, 0, 10, 10.5)],
+        roofs=[box(0, 0, 10, 10)],
+        scores=np.array([0.95]),
+        heights=np.array([7.0]),
+        offsets_model=np.zeros((1, 2)),
+        offsets_src=np.zeros((1, 2)),
+    )
+    m = merge_tiles([a, b])
+    assert len(m["footprints"]) == 2
+    assert sorted(m["heights"].tolist()) == [6.0, 7.0]  # the higher-scored duplicate wins
