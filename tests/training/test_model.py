@@ -1,0 +1,186 @@
+"""Network heads, pseudo boxes and multi-level loss gating."""
+
+import numpy as np
+import pytest
+import torch
+from mlsbrn_train import levels as lv
+from mlsbrn_train.config import ModelConfig
+from mlsbrn_train.data.targets import collate, to_targets
+from mlsbrn_train.model import build_model
+from mlsbrn_train.model import heads as H
+from train_fixtures import toy_sample, with_level
+
+from mlsbrn_geo.geometry import ViewGeometry
+
+TINY = dict(
+    backbone="tiny", fpn_channels=32, anchor_scale=4.0, roi_batch_per_image=64, rpn_batch_per_image=64
+)
+
+
+def test_rot90_feature_matches_torch_and_vector_rotation():
+    x = torch.randn(2, 3, 9, 9)
+    for k in range(4):
+        assert torch.equal(H.rot90_feature(x, k), torch.rot90(x, k, dims=(2, 3)))
+    # a vector between two marked pixels rotates like rotate_vectors says
+    m = torch.zeros(1, 2, 9, 9)
+    p0, d = np.array([2, 3]), np.array([4, 1])  # (x, y), (dx, dy)
+    m[0, 0, p0[1], p0[0]] = 1
+    m[0, 1, p0[1] + d[1], p0[0] + d[0]] = 1
+    for k in range(4):
+        r = H.rot90_feature(m, k)[0]
+        a = np.argwhere(r[0].numpy())[0][::-1]  # (x, y)
+        b = np.argwhere(r[1].numpy())[0][::-1]
+        v = H.rotate_vectors(torch.tensor(d, dtype=torch.float32), k).numpy()
+        np.testing.assert_allclose(b - a, v)
+
+
+def test_offset_fusion_rule():
+    t = torch.tensor([[0.3, -0.6], [-0.2, 0.1]])
+    branches = torch.stack([H.rotate_vectors(t, k) for k in range(4)], 1)
+    torch.testing.assert_close(H.OffsetHead.fuse(branches), t)
+    # per axis: largest magnitude over branches, sign of the 0 deg branch
+    b = branches.clone()
+    b[0, 2] = H.rotate_vectors(torch.tensor([0.9, -0.1]), 2)  # branch 180 says |x| = 0.9
+    fused = H.OffsetHead.fuse(b[:1])
+    torch.testing.assert_close(fused, torch.tensor([[0.9, -0.6]]))
+
+
+def test_encodings_round_trip():
+    boxes = torch.tensor([[10.0, 20.0, 50.0, 100.0], [0.0, 0.0, 30.0, 30.0]])
+    off = torch.tensor([[4.0, -12.0], [-3.0, 6.0]])
+    enc = H.encode_offsets(off, boxes)
+    torch.testing.assert_close(enc[0], torch.tensor([4 / 40 / 0.5, -12 / 80 / 0.5]))
+    torch.testing.assert_close(H.decode_offsets(enc, boxes), off)
+    h = torch.tensor([12.0, 30.0])
+    gsd = torch.tensor([0.6, 0.5])
+    torch.testing.assert_close(H.decode_heights(H.encode_heights(h, boxes, gsd), boxes, gsd), h)
+
+
+def test_pseudo_boxes_match_view_geometry():
+    heights = np.array([10.0, 25.0])
+    view = ViewGeometry(off_nadir_deg=30.0, offset_angle_deg=120.0, gsd_m=0.5)
+    phi = np.radians(view.offset_angle_deg)
+    v = lv.pseudo_offsets_h(heights, view.gsd_m, view.tan_off_nadir, (np.sin(phi), np.cos(phi)))
+    np.testing.assert_allclose(v, view.offset_px(heights), atol=1e-9)
+    fb = torch.tensor([[50.0, 60.0, 80.0, 90.0], [5.0, 5.0, 25.0, 15.0]], dtype=torch.float64)
+    boxes = lv.pseudo_boxes_h(fb, torch.as_tensor(v), (100, 100))
+    for i in range(2):
+        roof = fb[i].numpy() + np.tile(v[i], 2)
+        exp = np.array(
+            [min(fb[i, 0], roof[0]), min(fb[i, 1], roof[1]), max(fb[i, 2], roof[2]), max(fb[i, 3], roof[3])]
+        )
+        exp = np.clip(exp, 0, 100)
+        np.testing.assert_allclose(boxes[i].numpy(), exp)
+    n = lv.pseudo_boxes_n(fb, (1.2, 2.0), (100, 100))
+    np.testing.assert_allclose(n[0].numpy(), [65 - 18, 75 - 30, 65 + 18, 100])  # 105 clipped
+    assert float(n[1, 1]) == 0.0  # clipped
+
+
+def test_level_and_gates():
+    assert (
+        lv.level_of(True, True) == "OH"
+        and lv.level_of(False, True) == "H"
+        and lv.level_of(False, False) == "N"
+    )
+    g = lv.gate_table(torch.tensor([0, 1, 2]))
+    assert g["rofe"].tolist() == [1, 1, 1]
+    assert g["rpn"].tolist() == [1, 1, 0] and g["height"].tolist() == [1, 1, 0]
+    for term in ("box", "roof_mask", "offset", "off_nadir", "offset_angle"):
+        assert g[term].tolist() == [1, 0, 0]
+
+
+def _batch(levels, size=128):
+    return collate([to_targets(with_level(toy_sample(i, size=size), lev)) for i, lev in enumerate(levels)])
+
+
+ACTIVE = {
+    "OH": {
+        "rpn_objectness",
+        "rpn_box",
+        "box_cls",
+        "box_reg",
+        "roof_mask",
+        "offset",
+        "rofe",
+        "height",
+        "off_nadir",
+        "offset_angle",
+    },
+    "H": {"rpn_objectness", "rpn_box", "rofe", "height"},
+    "N": {"rofe"},
+}
+
+
+@pytest.mark.parametrize("level", ["OH", "H", "N"])
+def test_loss_gating_gradients(level):
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**TINY)).train()
+    losses = model(*_batch([level, level]))
+    assert set(losses) == ACTIVE["OH"]
+    params = [p for p in model.parameters() if p.requires_grad]
+    for name, value in losses.items():
+        grads = torch.autograd.grad(value, params, retain_graph=True, allow_unused=True)
+        gnorm = sum(float(g.abs().sum()) for g in grads if g is not None)
+        if name in ACTIVE[level]:
+            assert torch.isfinite(value) and gnorm > 0, f"{level}: {name} should train"
+        else:
+            assert float(value.detach()) == 0.0 and gnorm == 0.0, f"{level}: {name} should be gated off"
+
+
+def test_rofe_gradient_reaches_roof_and_offset_heads():
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**TINY)).train()
+    losses = model(*_batch(["N"]))
+    losses["rofe"].backward()
+    roi = model.roi_heads
+    assert any(float(p.grad.abs().sum()) > 0 for p in roi.roof_head.parameters() if p.grad is not None)
+    assert any(float(p.grad.abs().sum()) > 0 for p in roi.offset_head.parameters() if p.grad is not None)
+
+
+def test_mixed_batch_and_h_pseudo_boxes_use_detached_pbc():
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**TINY)).train()
+    images, targets = _batch(["OH", "H", "N"])
+    _, feats = model._features(images)
+    tan, sc = model._image_heads(feats)
+    det = model.detection_targets(targets, tan, sc, (128, 128))
+    assert not det[1]["boxes"].requires_grad
+    v = lv.pseudo_offsets_h(targets[1]["heights"].numpy(), 0.6, float(tan[1]), sc[1].detach().numpy())
+    exp = lv.pseudo_boxes_h(
+        targets[1]["footprint_boxes"], torch.as_tensor(v, dtype=torch.float32), (128, 128)
+    )
+    torch.testing.assert_close(det[1]["boxes"], exp)
+    torch.testing.assert_close(det[0]["boxes"], targets[0]["building_boxes"])
+    losses = model(images, targets)
+    assert all(torch.isfinite(v) for v in losses.values())
+    assert float(losses["offset"]) > 0 and float(losses["height"]) > 0
+
+
+def test_loft_foa_is_the_same_code_with_modules_off():
+    cfg = ModelConfig(**TINY, pbc=False, rofe=False, height=False)
+    model = build_model(cfg).train()
+    losses = model(*_batch(["OH"]))
+    assert set(losses) == {"rpn_objectness", "rpn_box", "box_cls", "box_reg", "roof_mask", "offset"}
+    model.eval()
+    with torch.no_grad():
+        out = model(torch.rand(1, 3, 128, 128) * 255)[0]
+    assert out["footprint_masks"].shape[1:] == (1, 28, 28) and out["off_nadir_tan"].shape == (1,)
+    assert float(out["heights"].abs().sum()) == 0.0
+
+
+def test_any_tile_size_and_outputs():
+    model = build_model(ModelConfig(**TINY)).eval()
+    for size in (96, 160):
+        with torch.no_grad():
+            out = model(torch.rand(1, 3, size, size) * 255)[0]
+        k = out["boxes"].shape[0]
+        assert out["scores"].shape == (k,) and out["offsets"].shape == (k, 2) and out["heights"].shape == (k,)
+        assert out["offset_angle_sincos"].shape == (2,)
+        if k:
+            assert float(out["boxes"][:, 2].max()) <= size and float(out["roof_masks"].max()) <= 1.0
+
+
+def test_bad_input_is_explained():
+    model = build_model(ModelConfig(**TINY)).eval()
+    with pytest.raises(ValueError, match=r"\[B, 3, H, W\]"):
+        model(torch.zeros(3, 64, 64))

@@ -1,0 +1,7 @@
+"""mlsbrn_train: the MLS-BRN network, multi-level training, evaluation and ONNX export (needs torch).
+
+The core package :mod:`mlsbrn_geo` never imports this one; this one imports the core's view geometry,
+ONNX contract, polygon metrics and synthetic generator.
+"""
+
+__version__ = "0.1.0"

@@ -1,0 +1,137 @@
+"""``mlsbrn-train``: train, evaluate, export, split.
+
+Expected problems raise :class:`mlsbrn_geo.errors.MlsbrnError` and print as one line with a non-zero exit.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+from mlsbrn_geo.errors import InputError, MlsbrnError
+
+
+def _cmd_train(args) -> int:
+    from .config import load_config
+    from .train import train
+
+    cfg = load_config(args.config)
+    out = Path(args.out) if args.out else Path("runs") / cfg.name
+    last = train(
+        cfg, out, device=args.device, resume=args.resume, progress=not args.quiet, max_steps=args.max_steps
+    )
+    print(json.dumps({"out": str(out), "last": last}, indent=2))
+    return 0
+
+
+def _cmd_evaluate(args) -> int:
+    from .evaluate import evaluate_model
+
+    summary = evaluate_model(
+        args.model,
+        data=args.data,
+        images=args.images,
+        n_synthetic=args.n,
+        seed=args.seed,
+        tile_size=args.tile_size,
+        score_threshold=args.score_threshold,
+        device=args.device,
+        json_out=args.json,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
+    print(json.dumps(summary, indent=2))
+    return 0
+
+
+def _cmd_export(args) -> int:
+    from .export import export_onnx
+
+    meta = export_onnx(
+        args.checkpoint, args.output, overwrite=args.overwrite, model_version=args.model_version
+    )
+    print(
+        f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
+    )
+    return 0
+
+
+def _cmd_split(args) -> int:
+    from .data.splits import split_file
+
+    counts = split_file(
+        args.annotations, args.output, args.fractions, seed=args.seed, overwrite=args.overwrite
+    )
+    print(json.dumps(counts))
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="mlsbrn-train", description="Train, evaluate and export MLS-BRN models.")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    t = sub.add_parser("train", help="train from a YAML/TOML config")
+    t.add_argument("config")
+    t.add_argument("--resume", action="store_true", help="continue from OUT/last.pt with identical state")
+    t.add_argument("--device", default="cpu", help="cpu or cuda")
+    t.add_argument("--out", help="output folder (default runs/NAME)")
+    t.add_argument(
+        "--max-steps", type=int, default=None, help="stop after this many steps (schedule unchanged)"
+    )
+    t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.set_defaults(func=_cmd_train)
+
+    e = sub.add_parser("evaluate", help="evaluate a checkpoint (.pt) or an exported model (.onnx)")
+    e.add_argument("model")
+    e.add_argument("--data", help="BONAI-format COCO JSON; default: a synthetic test split")
+    e.add_argument("--images", help="image folder of --data (default: images/ beside it)")
+    e.add_argument("--n", type=int, default=20, help="synthetic test images (without --data)")
+    e.add_argument("--seed", type=int, default=12345, help="seed of the synthetic test split")
+    e.add_argument("--tile-size", type=int, default=None, help="synthetic tile size (default: the model's)")
+    e.add_argument("--score-threshold", type=float, default=0.4)
+    e.add_argument("--device", default="cpu")
+    e.add_argument("--json", help="write the summary JSON here")
+    e.add_argument("--overwrite", action="store_true")
+    e.add_argument("--quiet", action="store_true")
+    e.set_defaults(func=_cmd_evaluate)
+
+    x = sub.add_parser("export", help="export a checkpoint to the mlsbrn ONNX contract")
+    x.add_argument("checkpoint")
+    x.add_argument("-o", "--output", required=True)
+    x.add_argument("--model-version", default=None)
+    x.add_argument("--overwrite", action="store_true")
+    x.set_defaults(func=_cmd_export)
+
+    s = sub.add_parser("split", help="make BN_30/70 or 30/30/40 supervision-level splits of a COCO file")
+    s.add_argument("annotations")
+    s.add_argument("-o", "--output", required=True)
+    s.add_argument("--fractions", type=float, nargs="+", default=[0.3, 0.7], help="OH H [N], summing to 1")
+    s.add_argument("--seed", type=int, default=0)
+    s.add_argument("--overwrite", action="store_true")
+    s.set_defaults(func=_cmd_split)
+    return p
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    if not getattr(args, "func", None):
+        parser.print_help()
+        return 2
+    try:
+        return int(args.func(args) or 0)
+    except MlsbrnError as exc:
+        print(f"mlsbrn-train {args.command}: error: {exc}", file=sys.stderr)
+        return getattr(exc, "exit_code", 1)
+    except KeyboardInterrupt:
+        print(f"mlsbrn-train {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+__all__ = ["main", "build_parser", "InputError"]
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())

@@ -1,0 +1,232 @@
+"""Training configuration: dataclasses read from YAML (or TOML), unknown keys rejected.
+
+A config file has four sections, each optional (defaults below)::
+
+    model:    backbone, FPN width, anchors, head depth/width, module switches, loss weights
+    data:     synthetic (on-the-fly generator) or coco (BONAI-format JSON), tile size, augmentation
+    schedule: SGD lr/momentum/weight decay, warm-up, step decay, gradient clip, steps, batch size
+    seed, log_every, ckpt_every
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Dict, List, Mapping, Optional, Tuple, Type, TypeVar
+
+from mlsbrn_geo.errors import InputError
+
+T = TypeVar("T")
+
+#: Supervision levels, paper section 3.3 (index used in tensors).
+LEVELS = ("OH", "H", "N")
+
+
+@dataclass
+class LossWeights:
+    """Paper weights (section 3.4): alpha1..alpha7, beta (LOFT-FOA) and lambda1 of the angle regulariser."""
+
+    rpn: float = 1.0  # alpha1
+    height: float = 32.0  # alpha2
+    box: float = 1.0  # alpha3
+    roof_mask: float = 1.0  # alpha4
+    offset: float = 16.0  # alpha5
+    off_nadir: float = 1.0  # alpha6
+    offset_angle: float = 8.0  # alpha7
+    rofe: float = 1.0
+    angle_norm: float = 0.1  # lambda1
+
+
+@dataclass
+class ModelConfig:
+    """Network. Defaults are the small CPU configuration; ``paper.yaml`` sets the reference values."""
+
+    backbone: str = "resnet18"  # resnet18 | resnet34 | resnet50 | tiny
+    norm: str = "gn"  # gn | bn | frozen_bn | none  (backbone norm layer; training from scratch)
+    heads_norm: bool = True  # GroupNorm in the head convolutions
+    fpn_channels: int = 128
+    tiny_widths: Tuple[int, int, int, int] = (16, 32, 64, 128)  # only for backbone "tiny"
+    anchor_scale: float = 8.0  # anchor side = scale * stride (strides 4, 8, 16, 32, 64)
+    anchor_ratios: Tuple[float, ...] = (0.5, 1.0, 2.0)
+    rpn_pre_nms_train: int = 1000
+    rpn_post_nms_train: int = 500
+    rpn_pre_nms_test: int = 500
+    rpn_post_nms_test: int = 300
+    rpn_batch_per_image: int = 256
+    roi_batch_per_image: int = 256
+    roi_positive_fraction: float = 0.25
+    box_fc: int = 256  # paper 1024
+    mask_convs: int = 2  # paper 4
+    mask_channels: int = 64  # paper 256
+    offset_convs: int = 2  # paper 10 (per rotated branch)
+    offset_channels: int = 64
+    offset_fc: int = 256  # paper 1024
+    rofe_convs: int = 2  # paper 8
+    rofe_channels: int = 32  # paper 256
+    height_convs: int = 2  # paper 10
+    height_channels: int = 64
+    height_fc: int = 256
+    pbc_channels: int = 64
+    pbc_angle_convs: int = 4
+    pbc_nadir_convs: int = 6  # paper 8
+    mask_size: int = 28
+    score_thresh: float = 0.05
+    nms_thresh: float = 0.5
+    detections_per_img: int = 200
+    # Module switches (LOFT-FOA: pbc, rofe, height off).
+    roof_mask: bool = True
+    offset: bool = True
+    rofe: bool = True
+    height: bool = True
+    pbc: bool = True
+    # X^N pseudo boxes: footprint box enlarged about its centre by (w, h) factors.
+    pseudo_n_enlarge: Tuple[float, float] = (1.2, 2.0)
+    loss_weights: LossWeights = field(default_factory=LossWeights)
+
+    def modules(self) -> Dict[str, bool]:
+        return {
+            "roof_mask": self.roof_mask,
+            "offset": self.offset,
+            "rofe": self.rofe,
+            "height": self.height,
+            "pbc": self.pbc,
+        }
+
+
+@dataclass
+class AugmentConfig:
+    hflip: float = 0.5
+    vflip: float = 0.5
+    rot90: float = 0.5
+    scale_jitter: Tuple[float, float] = (1.0, 1.0)  # (min, max) factor; GSD updated
+    photometric: float = 0.5
+
+
+@dataclass
+class DataConfig:
+    """``kind: synthetic`` renders scenes on the fly; ``kind: coco`` reads a BONAI-format JSON."""
+
+    kind: str = "synthetic"
+    tile_size: int = 256
+    # synthetic
+    styles: Tuple[str, ...] = ("suburb", "midrise")
+    gsd_m: float = 0.6
+    off_nadir_deg: Tuple[float, float] = (10.0, 35.0)
+    # coco
+    annotations: Optional[str] = None
+    images: Optional[str] = None
+    default_gsd_m: float = 0.6
+    num_workers: int = 0
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
+
+
+@dataclass
+class ScheduleConfig:
+    """SGD schedule of the paper (lr 0.01 for 8 images, warm-up 300 it, steps at 16/24 and 22/24 of training)."""
+
+    steps: int = 2000
+    batch_size: int = 2
+    lr: float = 0.01
+    momentum: float = 0.9
+    weight_decay: float = 1e-4
+    warmup_iters: int = 100
+    warmup_factor: float = 0.001
+    milestones: Tuple[float, ...] = (16 / 24, 22 / 24)  # fractions of `steps`
+    gamma: float = 0.1
+    grad_clip: float = 35.0
+
+
+@dataclass
+class TrainConfig:
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=DataConfig)
+    schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
+    seed: int = 0
+    log_every: int = 10
+    ckpt_every: int = 200
+    name: str = "mlsbrn"
+
+    def to_dict(self) -> Dict[str, Any]:
+        return json.loads(json.dumps(dataclasses.asdict(self)))
+
+
+def _build(cls: Type[T], raw: Mapping[str, Any], where: str) -> T:
+    if not isinstance(raw, Mapping):
+        raise InputError(f"config section '{where}' must be a mapping, got {type(raw).__name__}")
+    fields = {f.name: f for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+    unknown = sorted(set(raw) - set(fields))
+    if unknown:
+        raise InputError(f"config section '{where}' has unknown keys {unknown}; known keys: {sorted(fields)}")
+    kwargs: Dict[str, Any] = {}
+    for name, value in raw.items():
+        default = getattr(cls(), name)  # type: ignore[call-arg]
+        if dataclasses.is_dataclass(default):
+            kwargs[name] = _build(type(default), value, f"{where}.{name}")
+        elif isinstance(default, tuple):
+            kwargs[name] = tuple(value) if isinstance(value, (list, tuple)) else (value,)
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)  # type: ignore[call-arg]
+
+
+def config_from_dict(raw: Mapping[str, Any]) -> TrainConfig:
+    """Build a :class:`TrainConfig`, raising :class:`InputError` on unknown keys or bad values."""
+    cfg = _build(TrainConfig, raw or {}, "config")
+    validate(cfg)
+    return cfg
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a YAML (``.yaml``/``.yml``) or TOML (``.toml``) config file."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(
+            f"config file {p} not found; pass a path like training/mlsbrn_train/configs/tiny.yaml"
+        )
+    text = p.read_text()
+    if p.suffix == ".toml":
+        try:
+            import tomllib  # type: ignore[import-not-found]
+        except ImportError:  # pragma: no cover - python < 3.11
+            import tomli as tomllib  # type: ignore[no-redef]
+        raw = tomllib.loads(text)
+    else:
+        import yaml
+
+        raw = yaml.safe_load(text) or {}
+    return config_from_dict(raw)
+
+
+def packaged_config(name: str) -> Path:
+    """Path of a config shipped in ``mlsbrn_train/configs`` (``tiny``, ``cpu_small``, ``default_cpu``, ``paper``)."""
+    p = Path(__file__).parent / "configs" / f"{name}.yaml"
+    if not p.is_file():
+        raise InputError(f"no packaged config '{name}'; available: {list_packaged()}")
+    return p
+
+
+def list_packaged() -> List[str]:
+    return sorted(p.stem for p in (Path(__file__).parent / "configs").glob("*.yaml"))
+
+
+def validate(cfg: TrainConfig) -> None:
+    m, d, s = cfg.model, cfg.data, cfg.schedule
+    problems = []
+    if m.backbone not in ("resnet18", "resnet34", "resnet50", "tiny"):
+        problems.append(f"model.backbone '{m.backbone}' (use resnet18, resnet34, resnet50 or tiny)")
+    if m.norm not in ("gn", "bn", "frozen_bn", "none"):
+        problems.append(f"model.norm '{m.norm}' (use gn, bn, frozen_bn or none)")
+    if d.kind not in ("synthetic", "coco"):
+        problems.append(f"data.kind '{d.kind}' (use synthetic or coco)")
+    if d.kind == "coco" and not d.annotations:
+        problems.append("data.annotations is required for data.kind: coco (path to the COCO JSON)")
+    if d.tile_size % 32 or d.tile_size < 64:
+        problems.append(f"data.tile_size {d.tile_size} must be a multiple of 32, >= 64")
+    if s.batch_size < 1 or s.steps < 1:
+        problems.append("schedule.batch_size and schedule.steps must be >= 1")
+    if len(m.pseudo_n_enlarge) != 2:
+        problems.append("model.pseudo_n_enlarge must be [w_factor, h_factor]")
+    if problems:
+        raise InputError("invalid training config: " + "; ".join(problems))

@@ -1,0 +1,144 @@
+"""Export a checkpoint to the mlsbrn ONNX contract (:mod:`mlsbrn_geo.contract`).
+
+The whole inference graph (normalisation, backbone, RPN, NMS, RoI heads, decoding) is traced with the
+legacy exporter (``dynamo=False``, opset 17) for one tile ``[1, 3, S, S]`` of 0..255 RGB values. Outputs:
+boxes (building box), scores, roof / footprint masks (sigmoid, M x M in the box frame, not pasted),
+offsets (px), heights (m), off_nadir_tan, offset_angle_sincos. The metadata (:class:`ModelMetadata`) goes
+into ``metadata_props`` and is validated again after writing.
+"""
+
+from __future__ import annotations
+
+import io
+import warnings
+from pathlib import Path
+from typing import Optional, Tuple
+
+import torch
+from torch import Tensor, nn
+
+from mlsbrn_geo.contract import INPUT_NAME, OUTPUT_NAMES, ModelContractError, ModelMetadata, Normalisation
+from mlsbrn_geo.errors import OutputError
+from mlsbrn_geo.io_atomic import atomic_path, check_writable
+
+from . import __version__
+from .model import MLSBRN
+from .model.mlsbrn import count_parameters
+
+OPSET = 17
+
+
+class ContractWrapper(nn.Module):
+    """``image [1, 3, H, W]`` -> the contract's outputs, in :data:`OUTPUT_NAMES` order."""
+
+    def __init__(self, model: MLSBRN) -> None:
+        super().__init__()
+        self.model = model.eval()
+
+    def forward(self, image: Tensor) -> Tuple[Tensor, ...]:
+        r = self.model(image)[0]
+        return tuple(r[name] for name in OUTPUT_NAMES)
+
+
+def metadata_for(model: MLSBRN, cfg, model_version: Optional[str] = None, step: int = 0) -> ModelMetadata:
+    m = cfg.model
+    d = cfg.data
+    tile = d.tile_size
+    return ModelMetadata(
+        model_name=cfg.name,
+        model_version=model_version or f"{__version__}+step{step}",
+        tile_size=tile,
+        gsd_m=float(model.gsd_m),
+        score_threshold=0.5,
+        mask_threshold=0.5,
+        mask_size=m.mask_size,
+        max_building_px=int(tile // 2),
+        modules=m.modules(),
+        normalisation=Normalisation(
+            mean=model.pixel_mean.flatten().tolist(), std=model.pixel_std.flatten().tolist(), in_graph=True
+        ),
+        training={
+            "data": d.kind,
+            "annotations": d.annotations,
+            "styles": list(d.styles) if d.kind == "synthetic" else None,
+            "steps": step,
+            "batch_size": cfg.schedule.batch_size,
+            "lr": cfg.schedule.lr,
+            "seed": cfg.seed,
+        },
+        architecture={
+            "network": "MLS-BRN (torchvision detection parts)",
+            "backbone": m.backbone,
+            "norm": m.norm,
+            "fpn_channels": m.fpn_channels,
+            "parameters": count_parameters(model),
+            "heads": {
+                "mask_convs": m.mask_convs,
+                "offset_convs": m.offset_convs,
+                "rofe_convs": m.rofe_convs,
+                "height_convs": m.height_convs,
+            },
+            "opset": OPSET,
+        },
+    )
+
+
+def export_model(
+    model: MLSBRN, cfg, output, overwrite: bool = False, model_version: Optional[str] = None, step: int = 0
+):
+    """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`."""
+    import onnx
+
+    check_writable(output, overwrite)
+    tile = cfg.data.tile_size
+    wrapper = ContractWrapper(model.cpu()).eval()
+    dummy = torch.full((1, 3, tile, tile), 127.0)
+    # a textured dummy so that the traced graph sees detections (shapes stay dynamic in K)
+    dummy += 60 * torch.sin(torch.arange(tile, dtype=torch.float32) / 7.0)[None, None, :, None]
+    buf = io.BytesIO()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        with torch.no_grad():
+            torch.onnx.export(
+                wrapper,
+                (dummy,),
+                buf,
+                input_names=[INPUT_NAME],
+                output_names=list(OUTPUT_NAMES),
+                opset_version=OPSET,
+                dynamo=False,
+                dynamic_axes={n: {0: "K"} for n in OUTPUT_NAMES[:6]},
+            )
+    proto = onnx.load_from_string(buf.getvalue())
+    meta = metadata_for(model, cfg, model_version, step)
+    for k, v in meta.to_props().items():
+        entry = proto.metadata_props.add()
+        entry.key, entry.value = k, v
+    onnx.checker.check_model(proto)
+    with atomic_path(output, overwrite=overwrite) as tmp:
+        onnx.save(proto, str(tmp))
+    check = onnx.load(str(output), load_external_data=False)
+    try:
+        return ModelMetadata.from_props({p.key: p.value for p in check.metadata_props}, source=str(output))
+    except ModelContractError as exc:  # pragma: no cover - would be a bug here
+        raise OutputError(f"exported metadata does not validate: {exc}") from None
+
+
+def export_onnx(
+    checkpoint, output, overwrite: bool = False, model_version: Optional[str] = None
+) -> ModelMetadata:
+    """Export a training checkpoint (``last.pt``) to ``output``."""
+    from .train import load_model
+
+    model = load_model(checkpoint, "cpu")
+    return export_model(
+        model,
+        model.cfg_full,
+        output,
+        overwrite,
+        model_version,
+        step=int(model.train_step),  # type: ignore[attr-defined]
+    )
+
+
+__all__ = ["ContractWrapper", "export_model", "export_onnx", "metadata_for", "Path"]

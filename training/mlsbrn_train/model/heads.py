@@ -1,0 +1,292 @@
+"""Per-building and per-image heads of MLS-BRN, each with its loss beside it.
+
+Conventions: image x right, y down; ``offset = roof - footprint`` (dx, dy) px. RoI heads work in the frame
+of the RoI box (the building box, or a proposal for it). Every loss takes per-sample weights ``w`` (0 or 1,
+from the supervision level of the sample's image, see :mod:`mlsbrn_train.levels`) and is normalised by
+the number of active samples, so a term gated off for every sample is exactly zero with no gradient path.
+"""
+
+from __future__ import annotations
+
+from typing import Callable, List, Optional, Sequence, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
+
+from .backbone import group_norm
+
+OFFSET_SCALE = 0.5  # encoding (dx / w, dy / h) / 0.5
+HEIGHT_SCALE = 0.5  # encoding h / sqrt(w^2 + h^2) / 0.5
+
+
+def _weighted_mean(per_sample: Tensor, w: Tensor) -> Tensor:
+    """``sum(w * x) / max(sum(w), 1)``; zero (graph kept) when no sample is active."""
+    if per_sample.numel() == 0:
+        return per_sample.sum() * 0.0
+    return (per_sample * w).sum() / w.sum().clamp(min=1.0)
+
+
+def conv_stack(
+    cin: int, cout: int, n: int, norm: bool, strides: Optional[Sequence[int]] = None
+) -> nn.Sequential:
+    """``n`` 3x3 conv + (GroupNorm) + ReLU layers."""
+    layers: List[nn.Module] = []
+    for i in range(n):
+        s = strides[i] if strides is not None else 1
+        layers.append(nn.Conv2d(cin if i == 0 else cout, cout, 3, s, 1, bias=not norm))
+        if norm:
+            layers.append(group_norm(cout))
+        layers.append(nn.ReLU(inplace=True))
+    return nn.Sequential(*layers)
+
+
+# --------------------------------------------------------------------------------------------------
+# Roof mask head (Mask R-CNN mask head on the building box)
+# --------------------------------------------------------------------------------------------------
+
+
+class RoofMaskHead(nn.Module):
+    """RoIAlign 14x14 features -> convs -> 2x deconv -> 28x28 roof logits ``[N, 1, 28, 28]``."""
+
+    def __init__(self, in_channels: int, convs: int, channels: int, norm: bool) -> None:
+        super().__init__()
+        norm_layer: Optional[Callable[[int], nn.Module]] = group_norm if norm else None
+        self.body = MaskRCNNHeads(in_channels, [channels] * convs, 1, norm_layer=norm_layer)
+        self.predictor = MaskRCNNPredictor(channels, channels, 1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.predictor(self.body(x))
+
+
+def mask_loss(logits: Tensor, target: Tensor, w: Tensor) -> Tensor:
+    """Per-pixel BCE averaged per sample, then the weighted mean over samples."""
+    per = F.binary_cross_entropy_with_logits(logits[:, 0], target, reduction="none").flatten(1).mean(1)
+    return _weighted_mean(per, w)
+
+
+# --------------------------------------------------------------------------------------------------
+# Offset head with feature-rotated branches (LOFT-FOA)
+# --------------------------------------------------------------------------------------------------
+
+
+def rotate_vectors(v: Tensor, k: int) -> Tensor:
+    """Rotate (x, y) vectors like ``torch.rot90(feature, k, dims=(2, 3))`` rotates the feature map.
+
+    ``rot90`` with k=1 maps pixel (x, y) of a W-wide map to (y, W - x), so a vector (a, b) becomes
+    (b, -a). Also right for box-normalised (dx/w, dy/h) vectors, since w and h swap with the map.
+    """
+    k = k % 4
+    a, b = v[..., 0], v[..., 1]
+    if k == 0:
+        return v
+    if k == 1:
+        return torch.stack([b, -a], -1)
+    if k == 2:
+        return torch.stack([-a, -b], -1)
+    return torch.stack([-b, a], -1)
+
+
+def rot90_feature(x: Tensor, k: int) -> Tensor:
+    """``torch.rot90(x, k, dims=(2, 3))`` from flips and transposes (``aten::rot90`` has no ONNX symbolic)."""
+    k = k % 4
+    if k == 0:
+        return x
+    if k == 1:
+        return x.flip(3).transpose(2, 3)
+    if k == 2:
+        return x.flip(2).flip(3)
+    return x.transpose(2, 3).flip(3)
+
+
+class OffsetHead(nn.Module):
+    """RoI 7x7 feature rotated by 0/90/180/270 deg; one conv branch each; shared FCs; 2 values per branch.
+
+    ``forward`` returns the per-branch predictions ``[N, 4, 2]`` in each branch's rotated frame (encoded
+    units). :meth:`fuse` maps them back and fuses per axis: the largest magnitude over branches with the
+    sign of the 0 deg branch (reference inference rule).
+    """
+
+    def __init__(
+        self, in_channels: int, convs: int, channels: int, fc: int, norm: bool, roi_size: int = 7
+    ) -> None:
+        super().__init__()
+        self.branches = nn.ModuleList([conv_stack(in_channels, channels, convs, norm) for _ in range(4)])
+        out_ch = channels if convs > 0 else in_channels
+        self.fc = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(out_ch * roi_size * roi_size, fc),
+            nn.ReLU(inplace=True),
+            nn.Linear(fc, fc),
+            nn.ReLU(inplace=True),
+        )
+        self.out = nn.Linear(fc, 2)
+
+    def forward(self, x: Tensor) -> Tensor:
+        preds = []
+        for k, branch in enumerate(self.branches):
+            xr = rot90_feature(x, k)
+            preds.append(self.out(self.fc(branch(xr))))
+        return torch.stack(preds, 1)
+
+    @staticmethod
+    def fuse(branch_preds: Tensor) -> Tensor:
+        """``[N, 4, 2]`` rotated-frame predictions -> fused ``[N, 2]`` in the image frame (encoded)."""
+        back = torch.stack([rotate_vectors(branch_preds[:, k], -k) for k in range(4)], 1)
+        mag = back.abs().max(dim=1).values
+        sign = torch.where(back[:, 0] >= 0, torch.ones_like(mag), -torch.ones_like(mag))
+        return mag * sign
+
+
+def encode_offsets(offsets_px: Tensor, boxes: Tensor) -> Tensor:
+    wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0)
+    return offsets_px / wh / OFFSET_SCALE
+
+
+def decode_offsets(encoded: Tensor, boxes: Tensor) -> Tensor:
+    wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0)
+    return encoded * OFFSET_SCALE * wh
+
+
+def offset_loss(branch_preds: Tensor, target_encoded: Tensor, w: Tensor) -> Tensor:
+    """Smooth-L1 of every branch against the target rotated into its frame, mean over branches/axes."""
+    targets = torch.stack([rotate_vectors(target_encoded, k) for k in range(4)], 1)
+    per = F.smooth_l1_loss(branch_preds, targets, reduction="none", beta=1.0 / 9).mean((1, 2))
+    return _weighted_mean(per, w)
+
+
+# --------------------------------------------------------------------------------------------------
+# ROFE footprint head
+# --------------------------------------------------------------------------------------------------
+
+
+class RofeHead(nn.Module):
+    """Footprint logits ``[N, 1, M, M]`` from (offset dx, dy broadcast, roof logits): 3 input channels.
+
+    Not detached: its loss also trains the roof mask and offset heads (the ROFE idea).
+    """
+
+    def __init__(self, convs: int, channels: int, norm: bool) -> None:
+        super().__init__()
+        self.body = conv_stack(3, channels, convs, norm)
+        cin = channels if convs > 0 else 3
+        self.mix = nn.Sequential(nn.Conv2d(cin, channels, 1), nn.ReLU(inplace=True))
+        self.out = nn.Conv2d(channels, 1, 1)
+
+    def forward(self, offset_encoded: Tensor, roof_logits: Tensor) -> Tensor:
+        n, _, m, m2 = roof_logits.shape
+        off = offset_encoded[:, :, None, None].expand(n, 2, m, m2)
+        return self.out(self.mix(self.body(torch.cat([off, roof_logits], 1))))
+
+
+# --------------------------------------------------------------------------------------------------
+# Height head
+# --------------------------------------------------------------------------------------------------
+
+
+class HeightHead(nn.Module):
+    """RoI 7x7 -> convs -> 2 FC -> 1 value: ``h / sqrt(w^2 + h^2) / 0.5`` of the RoI box."""
+
+    def __init__(
+        self, in_channels: int, convs: int, channels: int, fc: int, norm: bool, roi_size: int = 7
+    ) -> None:
+        super().__init__()
+        self.body = conv_stack(in_channels, channels, convs, norm)
+        out_ch = channels if convs > 0 else in_channels
+        self.fc = nn.Sequential(
+            nn.Flatten(),
+            nn.Linear(out_ch * roi_size * roi_size, fc),
+            nn.ReLU(inplace=True),
+            nn.Linear(fc, fc),
+            nn.ReLU(inplace=True),
+            nn.Linear(fc, 1),
+        )
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc(self.body(x))[:, 0]
+
+
+def _diag(boxes: Tensor) -> Tensor:
+    wh = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1.0)
+    return torch.sqrt((wh**2).sum(1))
+
+
+def encode_heights(height_m: Tensor, boxes: Tensor, gsd_m: Tensor) -> Tensor:
+    """Height in metres -> box-normalised target. Heights are converted to pixels with the image GSD
+    (``gsd_m`` per sample) so the target is scale free; :func:`decode_heights` inverts it."""
+    return height_m / gsd_m / _diag(boxes) / HEIGHT_SCALE
+
+
+def decode_heights(encoded: Tensor, boxes: Tensor, gsd_m: Tensor) -> Tensor:
+    return encoded * HEIGHT_SCALE * _diag(boxes) * gsd_m
+
+
+def height_loss(pred: Tensor, target: Tensor, w: Tensor) -> Tensor:
+    return _weighted_mean(F.smooth_l1_loss(pred, target, reduction="none", beta=1.0 / 9), w)
+
+
+# --------------------------------------------------------------------------------------------------
+# PBC image heads (stride-4 FPN level, any tile size: global pooling)
+# --------------------------------------------------------------------------------------------------
+
+
+class _ImageHead(nn.Module):
+    def __init__(self, cin: int, channels: int, convs: int, n_strided: int, fcs: Sequence[int], norm: bool):
+        super().__init__()
+        strides = [2 if i < n_strided else 1 for i in range(convs)]
+        self.body = conv_stack(cin, channels, convs, norm, strides)
+        layers: List[nn.Module] = []
+        prev = channels if convs > 0 else cin
+        for f in fcs[:-1]:
+            layers += [nn.Linear(prev, f), nn.ReLU(inplace=True)]
+            prev = f
+        layers.append(nn.Linear(prev, fcs[-1]))
+        self.fc = nn.Sequential(*layers)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.fc(F.adaptive_avg_pool2d(self.body(x), 1).flatten(1))
+
+
+class OffsetAngleHead(_ImageHead):
+    """Convs (stride 2) -> global pool -> FC 64 -> FC 16 -> FC 2 -> tanh: (sin, cos) of the offset angle."""
+
+    def __init__(self, cin: int, channels: int, convs: int = 4, norm: bool = True) -> None:
+        super().__init__(cin, channels, convs, convs, (64, 16, 2), norm)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return torch.tanh(super().forward(x))
+
+
+class OffNadirHead(_ImageHead):
+    """Strided convs -> global pool -> FCs -> tan(off-nadir) ``[B]``."""
+
+    def __init__(self, cin: int, channels: int, convs: int = 8, norm: bool = True) -> None:
+        super().__init__(cin, channels, convs, min(convs, 4), (64, 16, 1), norm)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return super().forward(x)[:, 0]
+
+
+def offset_angle_loss(pred_sincos: Tensor, target_sincos: Tensor, w: Tensor, norm_weight: float) -> Tensor:
+    """``|v_pred - v_gt|_1 + lambda1 * | |v_pred|_2 - 1 |`` per image, weighted mean."""
+    per = (pred_sincos - target_sincos).abs().sum(1) + norm_weight * (pred_sincos.norm(dim=1) - 1).abs()
+    return _weighted_mean(per, w)
+
+
+def off_nadir_loss(pred_tan: Tensor, target_tan: Tensor, w: Tensor) -> Tensor:
+    return _weighted_mean((pred_tan - target_tan).abs(), w)
+
+
+def box_losses(
+    class_logits: Tensor, box_regression: Tensor, labels: Tensor, regression_targets: Tensor, w: Tensor
+) -> Tuple[Tensor, Tensor]:
+    """Fast R-CNN classification + box regression with per-RoI weights ``w``."""
+    cls = _weighted_mean(F.cross_entropy(class_logits, labels, reduction="none"), w)
+    pos = torch.where(labels > 0)[0]
+    box_regression = box_regression.reshape(box_regression.shape[0], -1, 4)
+    reg = F.smooth_l1_loss(
+        box_regression[pos, labels[pos]], regression_targets[pos], beta=1 / 9, reduction="none"
+    ).sum(1)
+    reg = (reg * w[pos]).sum() / (w.sum().clamp(min=1.0))
+    return cls, reg

@@ -1,0 +1,387 @@
+"""MLS-BRN: backbone + FPN, RPN and box head on the building box, roof mask, feature-rotated offset,
+ROFE footprint, height and PBC image heads, with multi-level loss gating.
+
+Composition of torchvision parts: :func:`build_backbone` (``BackboneWithFPN``), ``AnchorGenerator`` +
+``RegionProposalNetwork`` (subclassed only to ignore anchors of images whose level gates the RPN off),
+``MultiScaleRoIAlign`` poolers and ``RoIHeads`` (subclassed to add the building heads and per-RoI loss
+weights). Input: float images ``[B, 3, H, W]`` RGB 0..255; normalisation is part of the model, so an
+exported graph takes 0..255 values.
+
+Training targets (one dict per image, see :func:`mlsbrn_train.data.targets.to_targets`): ``footprint_boxes``
+``[N, 4]``, ``building_boxes`` ``[N, 4]`` (roof U footprint, valid for X^OH), ``roof_masks`` /
+``footprint_masks`` ``[N, H, W]`` uint8, ``offsets`` ``[N, 2]`` px, ``heights`` ``[N]`` m, ``level`` (0 OH, 1 H,
+2 N), ``gsd`` (m/px), ``off_nadir_tan``, ``offset_angle_sincos`` ``[2]`` and ``view_valid`` (image angles
+known). For X^H / X^N images the detection targets are pseudo building boxes (:mod:`mlsbrn_train.levels`).
+"""
+
+from __future__ import annotations
+
+from typing import Dict, List, Optional, Tuple
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+from torchvision.models.detection.anchor_utils import AnchorGenerator
+from torchvision.models.detection.faster_rcnn import FastRCNNPredictor, TwoMLPHead
+from torchvision.models.detection.image_list import ImageList
+from torchvision.models.detection.roi_heads import RoIHeads, project_masks_on_boxes
+from torchvision.models.detection.rpn import RegionProposalNetwork, RPNHead
+from torchvision.ops import MultiScaleRoIAlign
+
+from mlsbrn_geo.contract import Normalisation
+
+from .. import levels as lv
+from ..config import ModelConfig
+from . import heads as H
+from .backbone import build_backbone
+
+
+class GatedRPN(RegionProposalNetwork):
+    """RPN whose anchors are ignored (label -1) for images with ``rpn_on == 0`` in their target."""
+
+    def assign_targets_to_anchors(self, anchors, targets):  # type: ignore[override]
+        labels, matched = super().assign_targets_to_anchors(anchors, targets)
+        for i, t in enumerate(targets):
+            if float(t["rpn_on"]) == 0.0:
+                labels[i] = torch.full_like(labels[i], -1.0)
+        return labels, matched
+
+    def compute_loss(self, objectness, pred_bbox_deltas, labels, regression_targets):  # type: ignore[override]
+        if all(bool((lab >= 0).sum() == 0) for lab in labels):
+            zero = objectness.sum() * 0.0 + pred_bbox_deltas.sum() * 0.0
+            return zero, zero
+        return super().compute_loss(objectness, pred_bbox_deltas, labels, regression_targets)
+
+
+class BuildingRoIHeads(RoIHeads):
+    """torchvision ``RoIHeads`` (box branch) plus roof mask, offset, ROFE and height heads."""
+
+    def __init__(self, cfg: ModelConfig, box_roi_pool, box_head, box_predictor, fine_pool, coarse_pool):
+        super().__init__(
+            box_roi_pool,
+            box_head,
+            box_predictor,
+            fg_iou_thresh=0.5,
+            bg_iou_thresh=0.5,
+            batch_size_per_image=cfg.roi_batch_per_image,
+            positive_fraction=cfg.roi_positive_fraction,
+            bbox_reg_weights=None,
+            score_thresh=cfg.score_thresh,
+            nms_thresh=cfg.nms_thresh,
+            detections_per_img=cfg.detections_per_img,
+        )
+        c = cfg.fpn_channels
+        self.cfg = cfg
+        self.fine_pool = fine_pool  # 14x14 (roof mask)
+        self.coarse_pool = coarse_pool  # 7x7 (offset, height)
+        self.roof_head = (
+            H.RoofMaskHead(c, cfg.mask_convs, cfg.mask_channels, cfg.heads_norm) if cfg.roof_mask else None
+        )
+        self.offset_head = (
+            H.OffsetHead(c, cfg.offset_convs, cfg.offset_channels, cfg.offset_fc, cfg.heads_norm)
+            if cfg.offset
+            else None
+        )
+        self.rofe_head = H.RofeHead(cfg.rofe_convs, cfg.rofe_channels, cfg.heads_norm) if cfg.rofe else None
+        self.height_head = (
+            H.HeightHead(c, cfg.height_convs, cfg.height_channels, cfg.height_fc, cfg.heads_norm)
+            if cfg.height
+            else None
+        )
+
+    # ---------------------------------------------------------------------------------------------
+    def building_heads(
+        self, features: Dict[str, Tensor], boxes: List[Tensor], image_shapes: List[Tuple[int, int]]
+    ) -> Dict[str, Optional[Tensor]]:
+        """Raw head outputs for RoIs ``boxes`` (concatenated over images)."""
+        out: Dict[str, Optional[Tensor]] = {}
+        m = self.cfg.mask_size
+        roof = None
+        if self.roof_head is not None:
+            roof = self.roof_head(self.fine_pool(features, boxes, image_shapes))
+        out["roof_logits"] = roof
+        coarse = None
+        if self.offset_head is not None or self.height_head is not None:
+            coarse = self.coarse_pool(features, boxes, image_shapes)
+        if self.offset_head is not None:
+            branches = self.offset_head(coarse)
+            out["offset_branches"] = branches
+            out["offset_enc"] = H.OffsetHead.fuse(branches)
+        else:
+            out["offset_branches"] = None
+            out["offset_enc"] = None
+        if self.rofe_head is not None:
+            ref = torch.cat(boxes, 0)
+            roof_in = roof if roof is not None else ref.new_zeros((ref.shape[0], 1, m, m))
+            off_in = out["offset_enc"] if out["offset_enc"] is not None else ref.new_zeros((ref.shape[0], 2))
+            out["footprint_logits"] = self.rofe_head(off_in, roof_in)
+        else:
+            out["footprint_logits"] = None
+        out["height_enc"] = self.height_head(coarse) if self.height_head is not None else None
+        return out
+
+    # ---------------------------------------------------------------------------------------------
+    def forward_train(
+        self,
+        features: Dict[str, Tensor],
+        proposals: List[Tensor],
+        image_shapes: List[Tuple[int, int]],
+        targets: List[Dict[str, Tensor]],
+        gates: Dict[str, Tensor],
+    ) -> Dict[str, Tensor]:
+        proposals, matched_idxs, labels, regression_targets = self.select_training_samples(proposals, targets)
+        box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
+        class_logits, box_regression = self.box_predictor(box_features)
+        w_roi = torch.cat([gates["box"][i].expand(len(lab)) for i, lab in enumerate(labels)])
+        loss_cls, loss_reg = H.box_losses(
+            class_logits, box_regression, torch.cat(labels), torch.cat(regression_targets), w_roi
+        )
+        losses = {"box_cls": loss_cls, "box_reg": loss_reg}
+
+        pos_boxes, pos_matched, img_of = [], [], []
+        for i, (p, lab, mi) in enumerate(zip(proposals, labels, matched_idxs)):
+            pos = torch.where(lab > 0)[0]
+            pos_boxes.append(p[pos])
+            pos_matched.append(mi[pos])
+            img_of.append(torch.full((len(pos),), i, dtype=torch.long, device=p.device))
+        img = torch.cat(img_of)
+        rois = torch.cat(pos_boxes)
+        out = self.building_heads(features, pos_boxes, image_shapes)
+        m = self.cfg.mask_size
+
+        def gather(key: str) -> Tensor:
+            return torch.cat([t[key][mi] for t, mi in zip(targets, pos_matched)])
+
+        def weights(term: str) -> Tensor:
+            return gates[term][img]
+
+        if out["roof_logits"] is not None:
+            tgt = torch.cat(
+                [
+                    project_masks_on_boxes(t["roof_masks"], b, mi, m)
+                    for t, b, mi in zip(targets, pos_boxes, pos_matched)
+                ]
+            )
+            losses["roof_mask"] = H.mask_loss(out["roof_logits"], tgt, weights("roof_mask"))
+        if out["offset_branches"] is not None:
+            tgt = H.encode_offsets(gather("offsets"), rois)
+            losses["offset"] = H.offset_loss(out["offset_branches"], tgt, weights("offset"))
+        if out["footprint_logits"] is not None:
+            tgt = torch.cat(
+                [
+                    project_masks_on_boxes(t["footprint_masks"], b, mi, m)
+                    for t, b, mi in zip(targets, pos_boxes, pos_matched)
+                ]
+            )
+            losses["rofe"] = H.mask_loss(out["footprint_logits"], tgt, weights("rofe"))
+        if out["height_enc"] is not None:
+            gsd = torch.stack([t["gsd"] for t in targets])[img]
+            tgt = H.encode_heights(gather("heights"), rois, gsd)
+            losses["height"] = H.height_loss(out["height_enc"], tgt, weights("height"))
+        return losses
+
+    def forward_infer(
+        self,
+        features: Dict[str, Tensor],
+        proposals: List[Tensor],
+        image_shapes: List[Tuple[int, int]],
+        gsd_m: float,
+    ) -> List[Dict[str, Tensor]]:
+        box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
+        class_logits, box_regression = self.box_predictor(box_features)
+        boxes, scores, _labels = self.postprocess_detections(
+            class_logits, box_regression, proposals, image_shapes
+        )
+        out = self.building_heads(features, boxes, image_shapes)
+        m = self.cfg.mask_size
+        all_boxes = torch.cat(boxes, 0)
+        k = all_boxes.shape[0]
+        zeros_mask = all_boxes.new_zeros((k, 1, m, m))
+        roof = torch.sigmoid(out["roof_logits"]) if out["roof_logits"] is not None else zeros_mask
+        foot = torch.sigmoid(out["footprint_logits"]) if out["footprint_logits"] is not None else zeros_mask
+        offs = (
+            H.decode_offsets(out["offset_enc"], all_boxes)
+            if out["offset_enc"] is not None
+            else all_boxes.new_zeros((k, 2))
+        )
+        hts = (
+            H.decode_heights(out["height_enc"], all_boxes, torch.tensor(gsd_m, dtype=all_boxes.dtype))
+            if out["height_enc"] is not None
+            else all_boxes.new_zeros((k,))
+        )
+        results = []
+        start = 0
+        for b, s in zip(boxes, scores):
+            n = b.shape[0]
+            sl = slice(start, start + n)
+            results.append(
+                {
+                    "boxes": b,
+                    "scores": s,
+                    "roof_masks": roof[sl],
+                    "footprint_masks": foot[sl],
+                    "offsets": offs[sl],
+                    "heights": hts[sl],
+                }
+            )
+            start = start + n
+        return results
+
+
+class MLSBRN(nn.Module):
+    """The whole network. ``forward(images, targets)`` -> loss dict (training) or per-image results."""
+
+    def __init__(self, cfg: ModelConfig, gsd_m: float = 0.6, normalisation: Optional[Normalisation] = None):
+        super().__init__()
+        self.cfg = cfg
+        self.gsd_m = float(gsd_m)
+        norm = normalisation or Normalisation()
+        self.register_buffer("pixel_mean", torch.tensor(norm.mean, dtype=torch.float32).view(1, 3, 1, 1))
+        self.register_buffer("pixel_std", torch.tensor(norm.std, dtype=torch.float32).view(1, 3, 1, 1))
+        self.backbone = build_backbone(cfg.backbone, cfg.fpn_channels, cfg.norm, cfg.tiny_widths)
+        c = cfg.fpn_channels
+        sizes = tuple((float(cfg.anchor_scale * s),) for s in (4, 8, 16, 32, 64))
+        anchors = AnchorGenerator(sizes, (tuple(cfg.anchor_ratios),) * len(sizes))
+        self.rpn = GatedRPN(
+            anchors,
+            RPNHead(c, anchors.num_anchors_per_location()[0]),
+            fg_iou_thresh=0.7,
+            bg_iou_thresh=0.3,
+            batch_size_per_image=cfg.rpn_batch_per_image,
+            positive_fraction=0.5,
+            pre_nms_top_n={"training": cfg.rpn_pre_nms_train, "testing": cfg.rpn_pre_nms_test},
+            post_nms_top_n={"training": cfg.rpn_post_nms_train, "testing": cfg.rpn_post_nms_test},
+            nms_thresh=0.7,
+        )
+        levels = ["0", "1", "2", "3"]
+        box_pool = MultiScaleRoIAlign(levels, 7, 2)
+        self.roi_heads = BuildingRoIHeads(
+            cfg,
+            box_pool,
+            TwoMLPHead(c * 7 * 7, cfg.box_fc),
+            FastRCNNPredictor(cfg.box_fc, 2),
+            MultiScaleRoIAlign(levels, 14, 2),
+            MultiScaleRoIAlign(levels, 7, 2),
+        )
+        if cfg.pbc:
+            self.angle_head: Optional[nn.Module] = H.OffsetAngleHead(
+                c, cfg.pbc_channels, cfg.pbc_angle_convs, cfg.heads_norm
+            )
+            self.nadir_head: Optional[nn.Module] = H.OffNadirHead(
+                c, cfg.pbc_channels, cfg.pbc_nadir_convs, cfg.heads_norm
+            )
+        else:
+            self.angle_head = None
+            self.nadir_head = None
+
+    # ---------------------------------------------------------------------------------------------
+    def _features(self, images: Tensor) -> Tuple[ImageList, Dict[str, Tensor]]:
+        if images.dim() != 4 or images.shape[1] != 3:
+            raise ValueError(f"images must be [B, 3, H, W] RGB 0..255, got {tuple(images.shape)}")
+        h, w = int(images.shape[-2]), int(images.shape[-1])
+        x = (images - self.pixel_mean) / self.pixel_std
+        ph, pw = (-h) % 32, (-w) % 32
+        if ph or pw:
+            x = F.pad(x, (0, pw, 0, ph))
+        return ImageList(x, [(h, w)] * int(images.shape[0])), self.backbone(x)
+
+    def _image_heads(self, features: Dict[str, Tensor]) -> Tuple[Optional[Tensor], Optional[Tensor]]:
+        if self.angle_head is None or self.nadir_head is None:
+            return None, None
+        f = features["0"]
+        return self.nadir_head(f), self.angle_head(f)
+
+    def detection_targets(
+        self,
+        targets: List[Dict[str, Tensor]],
+        tan_pred: Optional[Tensor],
+        sincos_pred: Optional[Tensor],
+        size_hw: Tuple[int, int],
+    ) -> List[Dict[str, Tensor]]:
+        """Targets with ``boxes`` = building boxes (X^OH) or pseudo building boxes (X^H, X^N)."""
+        out = []
+        for i, t in enumerate(targets):
+            level = int(t["level"])
+            fb = t["footprint_boxes"]
+            if level == lv.LEVEL_INDEX["OH"]:
+                boxes = t["building_boxes"]
+            elif level == lv.LEVEL_INDEX["H"]:
+                if tan_pred is not None and sincos_pred is not None:
+                    tan_i = float(tan_pred[i].detach())
+                    sc_i = sincos_pred[i].detach().cpu().numpy()
+                elif bool(t["view_valid"]):
+                    tan_i = float(t["off_nadir_tan"])
+                    sc_i = t["offset_angle_sincos"].cpu().numpy()
+                else:
+                    raise ValueError(
+                        "an X^H image needs the PBC heads (model.pbc: true) or known image angles for its "
+                        "pseudo boxes"
+                    )
+                v = lv.pseudo_offsets_h(t["heights"].cpu().numpy(), float(t["gsd"]), tan_i, sc_i)
+                boxes = lv.pseudo_boxes_h(fb, torch.as_tensor(v, dtype=fb.dtype, device=fb.device), size_hw)
+            else:
+                boxes = lv.pseudo_boxes_n(fb, self.cfg.pseudo_n_enlarge, size_hw)
+            d = dict(t)
+            d["boxes"] = boxes
+            d["labels"] = torch.ones((boxes.shape[0],), dtype=torch.int64, device=boxes.device)
+            out.append(d)
+        return out
+
+    def forward(self, images: Tensor, targets: Optional[List[Dict[str, Tensor]]] = None):
+        image_list, features = self._features(images)
+        tan_pred, sincos_pred = self._image_heads(features)
+        if self.training:
+            if targets is None:
+                raise ValueError("training needs targets")
+            return self._losses(image_list, features, targets, tan_pred, sincos_pred)
+        proposals, _ = self.rpn(image_list, features)
+        results = self.roi_heads.forward_infer(features, proposals, image_list.image_sizes, self.gsd_m)
+        for i, r in enumerate(results):
+            r["off_nadir_tan"] = tan_pred[i : i + 1] if tan_pred is not None else images.new_zeros((1,))
+            r["offset_angle_sincos"] = sincos_pred[i] if sincos_pred is not None else images.new_zeros((2,))
+        return results
+
+    def _losses(self, image_list, features, targets, tan_pred, sincos_pred) -> Dict[str, Tensor]:
+        size_hw = image_list.image_sizes[0]
+        levels = torch.stack([t["level"].reshape(()) for t in targets]).long()
+        gates = lv.gate_table(levels)
+        det_targets = self.detection_targets(targets, tan_pred, sincos_pred, size_hw)
+        for t, on in zip(det_targets, gates["rpn"]):
+            t["rpn_on"] = on
+        proposals, rpn_losses = self.rpn(image_list, features, det_targets)
+        w = self.cfg.loss_weights
+        losses = {
+            "rpn_objectness": w.rpn * rpn_losses["loss_objectness"],
+            "rpn_box": w.rpn * rpn_losses["loss_rpn_box_reg"],
+        }
+        roi = self.roi_heads.forward_train(features, proposals, image_list.image_sizes, det_targets, gates)
+        scale = {
+            "box_cls": w.box,
+            "box_reg": w.box,
+            "roof_mask": w.roof_mask,
+            "offset": w.offset,
+            "rofe": w.rofe,
+            "height": w.height,
+        }
+        for k, v in roi.items():
+            losses[k] = scale[k] * v
+        if tan_pred is not None and sincos_pred is not None:
+            tan_t = torch.stack([t["off_nadir_tan"].reshape(()) for t in targets])
+            sc_t = torch.stack([t["offset_angle_sincos"] for t in targets])
+            valid = torch.stack([t["view_valid"].reshape(()).float() for t in targets])
+            losses["off_nadir"] = w.off_nadir * H.off_nadir_loss(tan_pred, tan_t, gates["off_nadir"] * valid)
+            losses["offset_angle"] = w.offset_angle * H.offset_angle_loss(
+                sincos_pred, sc_t, gates["offset_angle"] * valid, w.angle_norm
+            )
+        return losses
+
+
+def build_model(cfg: ModelConfig, gsd_m: float = 0.6) -> MLSBRN:
+    return MLSBRN(cfg, gsd_m=gsd_m)
+
+
+def count_parameters(model: nn.Module) -> int:
+    return int(sum(p.numel() for p in model.parameters()))
+
+
+__all__ = ["MLSBRN", "build_model", "count_parameters"]

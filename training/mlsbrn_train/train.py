@@ -1,0 +1,266 @@
+"""Training loop: SGD with linear warm-up and step decay, gradient clipping, checkpoints, CSV + TensorBoard.
+
+Resume restores model, optimiser, scheduler, RNG states (python, numpy, torch) and the data position
+(the stream is a pure function of the global sample index, see :mod:`mlsbrn_train.data.stream`), so a
+resumed run continues exactly as an uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import random
+import time
+from pathlib import Path
+from typing import Callable, Dict, List, Optional
+
+import numpy as np
+import torch
+from torch.utils.data import DataLoader
+
+from mlsbrn_geo.errors import InputError
+from mlsbrn_geo.io_atomic import atomic_path
+
+from .config import TrainConfig, config_from_dict
+from .data.stream import EpochPermutation, TrainStream
+from .data.targets import collate
+from .model import MLSBRN, build_model
+
+CKPT_NAME = "last.pt"
+
+
+def seed_everything(seed: int) -> None:
+    random.seed(seed)
+    np.random.seed(seed)  # noqa: NPY002 - global state for third-party code; ours uses Generators
+    torch.manual_seed(seed)
+
+
+def make_source(cfg: TrainConfig):
+    """The sample source ``i -> Sample`` of the config's data section."""
+    d = cfg.data
+    if d.kind == "synthetic":
+        from .data.synthetic import SyntheticSource
+
+        return SyntheticSource(d.tile_size, cfg.seed, d.styles, d.gsd_m, d.off_nadir_deg)
+    from .data.coco import CocoBuildings
+
+    ds = CocoBuildings(d.annotations, d.images, d.default_gsd_m)
+    perm = EpochPermutation(len(ds), cfg.seed)
+    return lambda i: ds[perm(i)]
+
+
+def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
+    s = cfg.schedule
+    milestones = [int(round(m * s.steps)) if m <= 1 else int(m) for m in s.milestones]
+
+    def f(it: int) -> float:
+        warm = 1.0
+        if it < s.warmup_iters:
+            a = it / max(1, s.warmup_iters)
+            warm = s.warmup_factor * (1 - a) + a
+        return warm * s.gamma ** sum(it >= m for m in milestones)
+
+    return f
+
+
+def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
+    s = cfg.schedule
+    decay, no_decay = [], []
+    for p in model.parameters():
+        if not p.requires_grad:
+            continue
+        (no_decay if p.ndim <= 1 else decay).append(p)
+    opt = torch.optim.SGD(
+        [{"params": decay, "weight_decay": s.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
+        lr=s.lr,
+        momentum=s.momentum,
+    )
+    sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
+    return opt, sched
+
+
+def _rng_state() -> Dict:
+    numpy_state = np.random.get_state()  # noqa: NPY002
+    return {"python": random.getstate(), "numpy": numpy_state, "torch": torch.get_rng_state()}
+
+
+def _set_rng_state(st: Dict) -> None:
+    random.setstate(st["python"])
+    np.random.set_state(st["numpy"])  # noqa: NPY002
+    torch.set_rng_state(st["torch"])
+
+
+def save_checkpoint(path: Path, model, opt, sched, step: int, cfg: TrainConfig) -> None:
+    state = {
+        "model": model.state_dict(),
+        "optimizer": opt.state_dict(),
+        "scheduler": sched.state_dict(),
+        "step": step,
+        "rng": _rng_state(),
+        "config": cfg.to_dict(),
+        "format": "mlsbrn_train/1",
+    }
+    with atomic_path(path, overwrite=True) as tmp:
+        torch.save(state, tmp)
+
+
+def load_model(ckpt_path, device: str = "cpu") -> MLSBRN:
+    """Model (eval mode) and its config from a checkpoint written by :func:`train`."""
+    p = Path(ckpt_path)
+    if not p.is_file():
+        raise InputError(f"checkpoint {p} not found")
+    st = torch.load(p, map_location=device, weights_only=False)
+    if not isinstance(st, dict) or st.get("format") != "mlsbrn_train/1":
+        raise InputError(f"{p} is not an mlsbrn_train checkpoint")
+    cfg = config_from_dict(st["config"])
+    model = build_model(
+        cfg.model, gsd_m=cfg.data.gsd_m if cfg.data.kind == "synthetic" else cfg.data.default_gsd_m
+    )
+    model.load_state_dict(st["model"])
+    model.cfg_full = cfg  # type: ignore[attr-defined]
+    model.train_step = int(st["step"])  # type: ignore[attr-defined]
+    return model.eval().to(device)
+
+
+class _Logger:
+    def __init__(self, out: Path, tensorboard: bool) -> None:
+        self.csv_path = out / "losses.csv"
+        self.fields: Optional[List[str]] = None
+        self.tb = None
+        if tensorboard:
+            try:
+                from torch.utils.tensorboard import SummaryWriter
+
+                self.tb = SummaryWriter(str(out / "tb"))
+            except Exception:  # pragma: no cover - tensorboard missing
+                self.tb = None
+
+    def log(self, step: int, row: Dict[str, float]) -> None:
+        row = {"step": step, **row}
+        if self.fields is None:
+            exists = self.csv_path.exists()
+            self.fields = list(row)
+            if exists:
+                with open(self.csv_path) as f:
+                    header = f.readline().strip().split(",")
+                if header == self.fields:
+                    pass
+                else:
+                    exists = False
+            if not exists:
+                with open(self.csv_path, "w", newline="") as f:
+                    csv.writer(f).writerow(self.fields)
+        with open(self.csv_path, "a", newline="") as f:
+            csv.writer(f).writerow([row.get(k, "") for k in self.fields])
+        if self.tb is not None:
+            for k, v in row.items():
+                if k != "step":
+                    self.tb.add_scalar(k, v, step)
+
+    def close(self) -> None:
+        if self.tb is not None:
+            self.tb.close()
+
+
+def train(
+    cfg: TrainConfig,
+    out_dir,
+    device: str = "cpu",
+    resume: bool = False,
+    progress: bool = True,
+    source=None,
+    max_steps: Optional[int] = None,
+    tensorboard: bool = True,
+) -> Dict[str, float]:
+    """Train ``cfg`` into ``out_dir`` (``last.pt``, ``losses.csv``, ``tb/``, ``config.json``).
+
+    ``source`` overrides the config's data (a callable ``i -> Sample``); ``max_steps`` stops early
+    (the schedule still spans ``cfg.schedule.steps``). Returns the last logged loss row.
+    """
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    if device.startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda requested but CUDA is not available; use --device cpu")
+    seed_everything(cfg.seed)
+    gsd = cfg.data.gsd_m if cfg.data.kind == "synthetic" else cfg.data.default_gsd_m
+    model = build_model(cfg.model, gsd_m=gsd).to(device)
+    opt, sched = make_optimizer(model, cfg)
+    step = 0
+    ckpt = out / CKPT_NAME
+    if resume:
+        if not ckpt.is_file():
+            raise InputError(f"--resume: no checkpoint {ckpt}; start without --resume")
+        st = torch.load(ckpt, map_location=device, weights_only=False)
+        model.load_state_dict(st["model"])
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        step = int(st["step"])
+    with atomic_path(out / "config.json", overwrite=True) as tmp:
+        tmp.write_text(json.dumps(cfg.to_dict(), indent=2))
+    s = cfg.schedule
+    end = s.steps if max_steps is None else min(s.steps, max_steps)
+    stream = TrainStream(
+        source if source is not None else make_source(cfg),
+        cfg.data.augment,
+        cfg.seed,
+        s.batch_size,
+        step * s.batch_size,
+    )
+    loader = DataLoader(
+        stream,
+        batch_size=s.batch_size,
+        collate_fn=collate,
+        num_workers=cfg.data.num_workers,
+        persistent_workers=False,
+    )
+    logger = _Logger(out, tensorboard)
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=end, initial=step, desc=cfg.name, unit="step")
+    model.train()
+    last: Dict[str, float] = {}
+    acc: Dict[str, float] = {}
+    n_acc = 0
+    t0 = time.perf_counter()
+    it = iter(loader)  # draws DataLoader's base seed from the torch RNG: before restoring it
+    if resume:
+        _set_rng_state(st["rng"])
+    try:
+        while step < end:
+            images, targets = next(it)
+            images = images.to(device)
+            targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
+            losses = model(images, targets)
+            total = sum(losses.values())
+            if not torch.isfinite(total):
+                raise FloatingPointError(f"loss is {float(total)} at step {step}: lower schedule.lr")
+            opt.zero_grad(set_to_none=True)
+            total.backward()
+            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
+            opt.step()
+            sched.step()
+            step += 1
+            for k, v in losses.items():
+                acc[k] = acc.get(k, 0.0) + float(v.detach())
+            acc["total"] = acc.get("total", 0.0) + float(total.detach())
+            acc["grad_norm"] = acc.get("grad_norm", 0.0) + float(gnorm)
+            n_acc += 1
+            if step % cfg.log_every == 0 or step == end:
+                last = {k: v / n_acc for k, v in acc.items()}
+                last["lr"] = opt.param_groups[0]["lr"]
+                last["sec_per_step"] = (time.perf_counter() - t0) / n_acc
+                logger.log(step, last)
+                acc, n_acc, t0 = {}, 0, time.perf_counter()
+                if bar is not None:
+                    bar.set_postfix(loss=f"{last['total']:.3f}")
+            if bar is not None:
+                bar.update(1)
+            if step % cfg.ckpt_every == 0 or step == end:
+                save_checkpoint(ckpt, model, opt, sched, step, cfg)
+    finally:
+        if bar is not None:
+            bar.close()
+        logger.close()
+    return last
