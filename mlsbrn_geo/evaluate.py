@@ -201,3 +201,79 @@ class FootprintEvaluator:
             "min_area": self.min_area,
             "score_threshold": self.score_threshold,
         }
+
+
+# --------------------------------------------------------------------------------------------------
+# Files (added by the geospatial core: `mlsbrn evaluate PRED.gpkg TRUTH.gpkg`)
+# --------------------------------------------------------------------------------------------------
+
+
+def _read_buildings_layer(path: object, role: str) -> object:
+    """Layer ``buildings`` of a vector file, or its only layer; :class:`InputError` otherwise."""
+    from pathlib import Path
+
+    import geopandas as gpd
+
+    from .errors import InputError
+
+    p = Path(str(path))
+    if not p.exists():
+        raise InputError(f"{role} file {p}: no such file")
+    try:
+        import pyogrio
+
+        layers = [str(row[0]) for row in pyogrio.list_layers(str(p))]
+    except ImportError:  # geopandas with fiona (QGIS's Debian Python)
+        import fiona
+
+        layers = list(fiona.listlayers(str(p)))
+    except Exception as exc:
+        raise InputError(
+            f"{role} file {p} is not a vector file GDAL can read ({str(exc).splitlines()[0]})"
+        ) from None
+    if "buildings" in layers:
+        layer = "buildings"
+    elif len(layers) == 1:
+        layer = layers[0]
+    else:
+        raise InputError(f"{role} file {p} has layers {layers} and none is named 'buildings'; keep one layer")
+    gdf = gpd.read_file(str(p), layer=layer)
+    return gdf[gdf.geometry.notna() & ~gdf.geometry.is_empty]
+
+
+def evaluate_files(
+    pred_gpkg: object, truth_gpkg: object, iou_threshold: float = 0.5, min_area_m2: float = 0.0
+) -> Dict[str, object]:
+    """Polygon metrics of a prediction file against a truth file (layer ``buildings`` or the only one).
+
+    Both files are taken as one image; the prediction is reprojected to the truth's CRS, and both to a
+    local UTM zone when that CRS is geographic, so IoU and ``min_area_m2`` are metric. Heights come
+    from a ``height_m`` field when both files have one; scores from ``score`` when present.
+    """
+    from .errors import InputError
+
+    pred = _read_buildings_layer(pred_gpkg, "prediction")
+    truth = _read_buildings_layer(truth_gpkg, "truth")
+    if (pred.crs is None) != (truth.crs is None):
+        raise InputError(
+            "one file has a CRS and the other has none; give both in map coordinates or both in pixels"
+        )
+    if truth.crs is not None:
+        pred = pred.to_crs(truth.crs)
+        if truth.crs.is_geographic and len(truth):
+            utm = truth.estimate_utm_crs()
+            pred, truth = pred.to_crs(utm), truth.to_crs(utm)
+    ev = FootprintEvaluator(iou_threshold=iou_threshold, min_area=min_area_m2)
+    has_h = "height_m" in pred.columns and "height_m" in truth.columns
+    ev.add_image(
+        list(pred.geometry),
+        pred["score"].to_numpy(dtype=float) if "score" in pred.columns else None,
+        list(truth.geometry),
+        pred_heights=pred["height_m"].to_numpy(dtype=float) if has_h else None,
+        gt_heights=truth["height_m"].to_numpy(dtype=float) if has_h else None,
+    )
+    out = ev.summary()
+    out["n_pred"] = int(len(pred))
+    out["n_truth"] = int(len(truth))
+    out["crs"] = truth.crs.to_string() if truth.crs is not None else None
+    return out

@@ -16,7 +16,7 @@ from .. import __version__
 from ..errors import MlsbrnError
 
 #: Sub-command modules (in ``mlsbrn_geo.cli``), in the order ``mlsbrn --help`` lists them.
-COMMANDS = ["synth"]
+COMMANDS = ["synth", "reconstruct", "info", "evaluate", "demo"]
 
 
 def build_parser() -> argparse.ArgumentParser:
