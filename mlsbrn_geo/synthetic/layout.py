@@ -1,0 +1,589 @@
+"""City layout: streets, blocks, lots, building footprints and heights, trees and cars.
+
+Everything here is in *scene pixel coordinates* (continuous, (0, 0) = top-left corner of the image,
+x right, y down), computed once per scene. A rotated street grid (the "grid frame", metres converted
+to pixels) is cut into blocks; building blocks into lots; each lot holds at most one building whose
+footprint lies inside the lot minus a setback, so footprints never overlap by construction.
+"""
+
+from __future__ import annotations
+
+import bisect
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Tuple
+
+import numpy as np
+
+from .spec import STYLE_PARAMS, StyleParams
+
+Rect = Tuple[float, float, float, float]  # x0, y0, x1, y1
+
+
+@dataclass
+class Box3D:
+    """A small rooftop box (AC unit, stair house): quad in scene px, height above the roof (m)."""
+
+    quad: np.ndarray  # [4, 2]
+    height_m: float
+    tone: float  # brightness factor relative to the roof
+
+
+@dataclass
+class LayoutBuilding:
+    """One building of the layout (scene px). ``rings[0]`` is the exterior, the rest are holes."""
+
+    id: int
+    rings: List[np.ndarray]
+    height_m: float
+    style: str
+    shape: str
+    roof_type: str  # "flat" or "gable"
+    ridge_axis: Optional[np.ndarray]  # for gable roofs: [2, 2] ridge end points (footprint px)
+    roof_rgb: Tuple[float, float, float]
+    facade_rgb: Tuple[float, float, float]
+    clutter: List[Box3D] = field(default_factory=list)
+    floor_m: float = 3.3
+    glass: bool = False
+
+
+@dataclass
+class Tree:
+    xy: Tuple[float, float]
+    radius_px: float
+    height_m: float
+    rgb: Tuple[float, float, float]
+
+
+@dataclass
+class Patch:
+    """A flat ground patch (road, sidewalk, park, parking, yard) drawn as a polygon."""
+
+    quad: np.ndarray
+    kind: str
+    rgb: Tuple[float, float, float]
+
+
+@dataclass
+class Layout:
+    buildings: List[LayoutBuilding]
+    patches: List[Patch]
+    trees: List[Tree]
+    cars: List[Patch]
+    grid_angle_deg: float
+
+
+# -------------------------------------------------------------------------------------------------
+# footprint shapes in a local frame (metres-as-pixels, centred on the origin)
+# -------------------------------------------------------------------------------------------------
+
+
+def _shape_rings(
+    kind: str, w: float, d: float, rng: np.random.Generator
+) -> Tuple[List[np.ndarray], List[Rect]]:
+    """Rings (exterior first, holes after) and solid parts (axis-aligned rects) of a footprint shape."""
+    if kind == "L":
+        t1 = d * rng.uniform(0.35, 0.6)
+        t2 = w * rng.uniform(0.35, 0.6)
+        ext = [(0, 0), (w, 0), (w, t1), (t2, t1), (t2, d), (0, d)]
+        parts = [(0, 0, w, t1), (0, t1, t2, d)]
+        holes: List[list] = []
+    elif kind == "T":
+        t1 = d * rng.uniform(0.3, 0.55)
+        s = w * rng.uniform(0.3, 0.55)
+        c = w * rng.uniform(0.35, 0.65)
+        c = min(max(c, s / 2 + 1e-3), w - s / 2 - 1e-3)
+        ext = [
+            (0, 0),
+            (w, 0),
+            (w, t1),
+            (c + s / 2, t1),
+            (c + s / 2, d),
+            (c - s / 2, d),
+            (c - s / 2, t1),
+            (0, t1),
+        ]
+        parts = [(0, 0, w, t1), (c - s / 2, t1, c + s / 2, d)]
+        holes = []
+    elif kind == "U":
+        t = w * rng.uniform(0.22, 0.35)
+        b = d * rng.uniform(0.3, 0.5)
+        ext = [(0, 0), (w, 0), (w, d), (w - t, d), (w - t, b), (t, b), (t, d), (0, d)]
+        parts = [(0, 0, w, b), (0, b, t, d), (w - t, b, w, d)]
+        holes = []
+    elif kind == "courtyard":
+        t = min(w, d) * rng.uniform(0.2, 0.3)
+        ext = [(0, 0), (w, 0), (w, d), (0, d)]
+        holes = [[(t, t), (t, d - t), (w - t, d - t), (w - t, t)]]
+        parts = [(0, 0, w, t), (0, d - t, w, d), (0, t, t, d - t), (w - t, t, w, d - t)]
+    elif kind == "round":
+        n = (8, 12, 16, 24)[int(rng.integers(4))]
+        a = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(0, np.pi / n)
+        ext = list(zip(w / 2 + w / 2 * np.cos(a), d / 2 + d / 2 * np.sin(a)))
+        holes = []
+        parts = [(w * 0.25, d * 0.25, w * 0.75, d * 0.75)]
+    else:  # rect
+        ext = [(0, 0), (w, 0), (w, d), (0, d)]
+        holes = []
+        parts = [(0, 0, w, d)]
+    off = np.array([w / 2, d / 2])
+    rings = [np.asarray(ext, dtype=np.float64) - off] + [
+        np.asarray(hh, dtype=np.float64) - off for hh in holes
+    ]
+    parts_c = [(p[0] - off[0], p[1] - off[1], p[2] - off[0], p[3] - off[1]) for p in parts]
+    return rings, parts_c
+
+
+def _rot(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]])
+
+
+def _rect_quad(x0: float, y0: float, x1: float, y1: float) -> np.ndarray:
+    return np.array([(x0, y0), (x1, y0), (x1, y1), (x0, y1)], dtype=np.float64)
+
+
+# -------------------------------------------------------------------------------------------------
+# palettes (linear reflectance-like 0..1)
+# -------------------------------------------------------------------------------------------------
+
+_ROOF_FAMILIES = {
+    "concrete": ((0.55, 0.55, 0.53), 0.08),
+    "dark": ((0.28, 0.29, 0.30), 0.06),
+    "white": ((0.82, 0.82, 0.80), 0.06),
+    "tile": ((0.62, 0.33, 0.24), 0.08),
+    "brown": ((0.45, 0.36, 0.28), 0.07),
+    "blue": ((0.30, 0.45, 0.62), 0.08),
+    "green": ((0.35, 0.52, 0.44), 0.07),
+    "tar": ((0.20, 0.20, 0.21), 0.04),
+}
+
+_FACADE_FAMILIES = {
+    "plaster": ((0.75, 0.72, 0.66), 0.08),
+    "concrete": ((0.60, 0.60, 0.58), 0.08),
+    "brick": ((0.58, 0.38, 0.30), 0.06),
+    "glass": ((0.32, 0.42, 0.50), 0.08),
+}
+
+
+def _jitter_rgb(
+    rng: np.random.Generator, base: Tuple[float, float, float], amp: float
+) -> Tuple[float, float, float]:
+    r = rng.random(4)
+    k = 0.8 + 0.4 * r[0]
+    a = amp * 0.6
+    return tuple(min(0.97, max(0.03, base[c] * k + a * (r[c + 1] - 0.5))) for c in range(3))  # type: ignore[return-value]
+
+
+def _pick(rng: np.random.Generator, cum: List[float]) -> int:
+    """Index drawn with cumulative weights ``cum`` (last = 1); much faster than ``rng.choice``."""
+    return min(bisect.bisect_right(cum, rng.random()), len(cum) - 1)
+
+
+def _cum(weights) -> List[float]:
+    w = np.asarray(weights, dtype=np.float64)
+    c = np.cumsum(w / w.sum())
+    c[-1] = 1.0
+    return [float(v) for v in c]
+
+
+@dataclass
+class Palette:
+    roof_families: List[str]
+    roof_weights: np.ndarray
+    facade_families: List[str]
+    facade_weights: np.ndarray
+    road_rgb: Tuple[float, float, float]
+    sidewalk_rgb: Tuple[float, float, float]
+    yard_rgbs: List[Tuple[float, float, float]]
+    park_rgb: Tuple[float, float, float]
+    tree_rgb: Tuple[float, float, float]
+    car_rgbs: List[Tuple[float, float, float]]
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, style: str) -> Palette:
+        names = list(_ROOF_FAMILIES)
+        k = int(rng.integers(3, len(names) + 1))
+        roof = list(rng.choice(names, size=k, replace=False))
+        if style == "suburb" and "tile" not in roof and rng.random() < 0.6:
+            roof.append("tile")
+        rw = rng.dirichlet(np.ones(len(roof)) * 1.5)
+        fac = list(_FACADE_FAMILIES)
+        fw = rng.dirichlet(np.ones(len(fac)) * 2.0)
+        if style == "highrise":
+            fw[fac.index("glass")] += 0.6
+            fw /= fw.sum()
+        road = _jitter_rgb(rng, (0.30, 0.30, 0.31), 0.03)
+        return cls(
+            roof_families=roof,
+            roof_weights=rw,
+            facade_families=fac,
+            facade_weights=fw,
+            road_rgb=road,
+            sidewalk_rgb=_jitter_rgb(rng, (0.58, 0.57, 0.54), 0.04),
+            yard_rgbs=[
+                _jitter_rgb(rng, c, 0.04)
+                for c in ((0.50, 0.49, 0.45), (0.30, 0.42, 0.22), (0.55, 0.50, 0.42))
+            ],
+            park_rgb=_jitter_rgb(rng, (0.26, 0.40, 0.18), 0.04),
+            tree_rgb=_jitter_rgb(rng, (0.14, 0.27, 0.11), 0.03),
+            car_rgbs=[
+                _jitter_rgb(rng, c, 0.03)
+                for c in (
+                    (0.9, 0.9, 0.9),
+                    (0.1, 0.1, 0.1),
+                    (0.6, 0.1, 0.1),
+                    (0.2, 0.3, 0.6),
+                    (0.55, 0.55, 0.57),
+                )
+            ],
+        )
+
+    def roof(self, rng: np.random.Generator, style: str) -> Tuple[float, float, float]:
+        fam = self.roof_families[_pick(rng, _cum(self.roof_weights))]
+        base, amp = _ROOF_FAMILIES[fam]
+        return _jitter_rgb(rng, base, amp)
+
+    def facade(self, rng: np.random.Generator) -> Tuple[Tuple[float, float, float], bool]:
+        fam = self.facade_families[_pick(rng, _cum(self.facade_weights))]
+        base, amp = _FACADE_FAMILIES[fam]
+        return _jitter_rgb(rng, base, amp), fam == "glass"
+
+
+# -------------------------------------------------------------------------------------------------
+# layout generation
+# -------------------------------------------------------------------------------------------------
+
+
+def _breaks(lo: float, hi: float, step: Tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+    """Street positions covering [lo, hi] with random spacings in ``step``."""
+    xs = [lo - rng.uniform(0.0, step[1])]
+    while xs[-1] < hi:
+        xs.append(xs[-1] + rng.uniform(*step))
+    return np.asarray(xs)
+
+
+def _split(length: float, lot: Tuple[float, float], rng: np.random.Generator) -> np.ndarray:
+    """Cut a block side into lots with sides in ``lot`` (as near as the length allows)."""
+    n = max(1, int(round(length / rng.uniform(*lot))))
+    w = rng.uniform(0.75, 1.25, n)
+    cuts = np.concatenate([[0.0], np.cumsum(w) / w.sum() * length])
+    return cuts
+
+
+def _height(rng: np.random.Generator, p: StyleParams) -> float:
+    h = p.height_median_m * float(np.exp(rng.normal(0.0, p.height_sigma)))
+    if rng.random() < 0.04:  # a few outliers: very low annexes or landmark towers
+        h *= 0.4 if rng.random() < 0.5 else 2.0
+    return float(np.clip(h, p.height_m[0], p.height_m[1]))
+
+
+def generate_layout(
+    rng: np.random.Generator,
+    style: str,
+    gsd_m: float,
+    region: Rect,
+    keep: Rect,
+    detail: bool = True,
+) -> Layout:
+    """Generate the city layout covering ``region`` (scene px); only objects that touch ``keep`` are kept.
+
+    ``keep`` is the area whose rendering or labels an object can affect (the caller passes the image
+    grown by the largest building lean and shadow, on the sides they come from).
+    """
+    px = 1.0 / gsd_m  # pixels per metre
+    if style == "suburb" or rng.random() < 0.4:
+        grid_angle = float(rng.uniform(0.0, 90.0))
+    else:
+        grid_angle = float(rng.normal(0.0, 4.0))
+    rot = _rot(grid_angle)
+    cx, cy = (region[0] + region[2]) / 2, (region[1] + region[3]) / 2
+    corners = np.array(
+        [(region[0], region[1]), (region[2], region[1]), (region[2], region[3]), (region[0], region[3])]
+    )
+    q = (corners - (cx, cy)) @ rot  # world -> grid frame (rot^T applied to row vectors)
+    qx0, qy0 = q.min(axis=0)
+    qx1, qy1 = q.max(axis=0)
+
+    def to_world(pts: np.ndarray) -> np.ndarray:
+        return pts @ rot.T + (cx, cy)
+
+    base = STYLE_PARAMS["midrise" if style == "mixed" else style]
+    palette = Palette.random(rng, style)
+    xs = _breaks(qx0, qx1, (base.block_m[0] * px, base.block_m[1] * px), rng)
+    ys = _breaks(qy0, qy1, (base.block_m[0] * px * 0.7, base.block_m[1] * px * 0.9), rng)
+    wx = rng.uniform(*base.road_m, len(xs)) * px
+    wy = rng.uniform(*base.road_m, len(ys)) * px
+    sidewalk = rng.uniform(1.0, 3.0) * px
+
+    kx0, ky0, kx1, ky1 = keep
+
+    def touches(pts: np.ndarray, grow: float = 0.0) -> bool:
+        return bool(
+            pts[:, 0].max() + grow >= kx0
+            and pts[:, 0].min() - grow <= kx1
+            and pts[:, 1].max() + grow >= ky0
+            and pts[:, 1].min() - grow <= ky1
+        )
+
+    patches: List[Patch] = []
+    cars: List[Patch] = []
+    # streets (sidewalk first, asphalt on top), as long quads in the grid frame
+    for positions, widths, vertical in ((xs, wx, True), (ys, wy, False)):
+        for s, w in zip(positions, widths):
+            for extra, kind, rgb in (
+                (sidewalk, "sidewalk", palette.sidewalk_rgb),
+                (0.0, "road", palette.road_rgb),
+            ):
+                hw = w / 2 + extra
+                quad = (
+                    _rect_quad(s - hw, qy0, s + hw, qy1) if vertical else _rect_quad(qx0, s - hw, qx1, s + hw)
+                )
+                wq = to_world(quad)
+                if touches(wq):
+                    patches.append(Patch(wq, kind, rgb))
+            if detail:
+                cars.extend(
+                    _street_cars(
+                        rng,
+                        s,
+                        w,
+                        (qy0, qy1) if vertical else (qx0, qx1),
+                        vertical,
+                        px,
+                        palette,
+                        to_world,
+                        touches,
+                    )
+                )
+
+    buildings: List[LayoutBuilding] = []
+    trees: List[Tree] = []
+    for i in range(len(xs) - 1):
+        for j in range(len(ys) - 1):
+            bx0 = xs[i] + wx[i] / 2 + sidewalk
+            bx1 = xs[i + 1] - wx[i + 1] / 2 - sidewalk
+            by0 = ys[j] + wy[j] / 2 + sidewalk
+            by1 = ys[j + 1] - wy[j + 1] / 2 - sidewalk
+            if bx1 - bx0 < 4 * px or by1 - by0 < 4 * px:
+                continue
+            block_q = _rect_quad(bx0, by0, bx1, by1)
+            block_w = to_world(block_q)
+            # a block's buildings can lean/shadow up to `keep`'s margin, which the caller included
+            if not touches(block_w):
+                continue
+            bstyle = (
+                style if style != "mixed" else ("suburb", "midrise", "highrise")[_pick(rng, [0.35, 0.8, 1.0])]
+            )
+            p = STYLE_PARAMS[bstyle]
+            r = rng.random()
+            if r < p.park:
+                patches.append(Patch(block_w, "park", palette.park_rgb))
+                if detail:
+                    trees.extend(_scatter_trees(rng, (bx0, by0, bx1, by1), [], 1.2, px, palette, to_world))
+                continue
+            if r < p.park + p.parking:
+                patches.append(Patch(block_w, "parking", palette.road_rgb))
+                if detail:
+                    cars.extend(_parking_cars(rng, (bx0, by0, bx1, by1), px, palette, to_world))
+                continue
+            patches.append(
+                Patch(block_w, "yard", palette.yard_rgbs[int(rng.integers(len(palette.yard_rgbs)))])
+            )
+            cut_x = _split(bx1 - bx0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + bx0
+            cut_y = _split(by1 - by0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + by0
+            lot_boxes: List[Rect] = []
+            for a in range(len(cut_x) - 1):
+                for b in range(len(cut_y) - 1):
+                    lot = (cut_x[a], cut_y[b], cut_x[a + 1], cut_y[b + 1])
+                    if rng.random() > p.occupancy:
+                        continue
+                    made = _lot_building(
+                        rng, lot, p, bstyle, px, palette, rot, to_world, len(buildings), detail
+                    )
+                    if made is None:
+                        continue
+                    bld, lbox = made
+                    lot_boxes.append(lbox)
+                    buildings.append(bld)
+            if detail and p.trees > 0:
+                trees.extend(
+                    _scatter_trees(rng, (bx0, by0, bx1, by1), lot_boxes, p.trees, px, palette, to_world)
+                )
+    trees = [t for t in trees if touches(np.array([t.xy]), t.radius_px)]
+    return Layout(buildings=buildings, patches=patches, trees=trees, cars=cars, grid_angle_deg=grid_angle)
+
+
+def _lot_building(
+    rng: np.random.Generator,
+    lot: Rect,
+    p: StyleParams,
+    style: str,
+    px: float,
+    palette: Palette,
+    rot: np.ndarray,
+    to_world,
+    next_id: int,
+    detail: bool,
+) -> Optional[Tuple[LayoutBuilding, Rect]]:
+    setback = rng.uniform(1.0, 3.0) * px
+    lw = lot[2] - lot[0] - 2 * setback
+    lh = lot[3] - lot[1] - 2 * setback
+    if lw < 4 * px or lh < 4 * px or lw < 5 or lh < 5:
+        return None
+    names = list(p.shapes)
+    kind = names[_pick(rng, _cum([p.shapes[n] for n in names]))]
+    if kind in ("U", "courtyard") and min(lw, lh) < 24 * px:
+        kind = "rect"
+    w = lw * rng.uniform(*p.fill)
+    d = lh * rng.uniform(*p.fill)
+    if kind == "round":
+        w = d = min(w, d)
+    beta = 0.0 if rng.random() < 0.75 else float(rng.uniform(-25.0, 25.0))
+    if rng.random() < 0.5:
+        beta += 90.0
+        w, d = d, w
+    rings, parts = _shape_rings(kind, w, d, rng)
+    r = _rot(beta)
+    rings = [ring @ r.T for ring in rings]
+    lo = rings[0].min(axis=0)
+    hi = rings[0].max(axis=0)
+    ext = hi - lo
+    scale = min(1.0, lw / ext[0], lh / ext[1])
+    if scale < 1.0:
+        rings = [ring * scale for ring in rings]
+        lo, hi, ext = lo * scale, hi * scale, ext * scale
+        parts = [tuple(v * scale for v in pt) for pt in parts]
+    if min(ext) < 4:
+        return None
+    # position inside the lot (grid frame), then to scene px
+    ox = lot[0] + setback - lo[0] + rng.uniform(0.0, max(0.0, lw - ext[0]))
+    oy = lot[1] + setback - lo[1] + rng.uniform(0.0, max(0.0, lh - ext[1]))
+    world_rings = [to_world(ring + (ox, oy)) for ring in rings]
+    lbox = (ox + lo[0], oy + lo[1], ox + hi[0], oy + hi[1])
+    height = _height(rng, p)
+    if kind in ("U", "courtyard", "T", "L"):
+        height = min(height, max(p.height_m[0], 0.6 * p.height_m[1]))
+    roof_type = "gable" if kind == "rect" and rng.random() < p.gable else "flat"
+    ridge = None
+    if roof_type == "gable":
+        # ridge along the long side of the rectangle, through its centre (local frame)
+        if w >= d:
+            rl = np.array([(-w / 2, 0.0), (w / 2, 0.0)])
+        else:
+            rl = np.array([(0.0, -d / 2), (0.0, d / 2)])
+        ridge = to_world(rl * scale @ r.T + (ox, oy))
+    facade, glass = palette.facade(rng)
+    roof_rgb = palette.roof(rng, style)
+    if roof_type == "gable" and rng.random() < 0.7:
+        roof_rgb = _jitter_rgb(rng, _ROOF_FAMILIES["tile" if rng.random() < 0.6 else "dark"][0], 0.05)
+    clutter: List[Box3D] = []
+    if detail and roof_type == "flat":
+        n_box = int(rng.poisson(min(12.0, 0.004 * w * d / (px * px) + 0.6)))
+        for _ in range(n_box):
+            part = parts[int(rng.integers(len(parts)))]
+            bw = rng.uniform(1.0, 4.0) * px
+            bd = rng.uniform(1.0, 4.0) * px
+            if part[2] - part[0] < bw + 2 * px or part[3] - part[1] < bd + 2 * px:
+                continue
+            x = rng.uniform(part[0] + px + bw / 2, part[2] - px - bw / 2)
+            y = rng.uniform(part[1] + px + bd / 2, part[3] - px - bd / 2)
+            q = _rect_quad(x - bw / 2, y - bd / 2, x + bw / 2, y + bd / 2) @ r.T + (ox, oy)
+            clutter.append(Box3D(to_world(q), float(rng.uniform(0.8, 3.0)), float(rng.uniform(0.75, 1.3))))
+    bld = LayoutBuilding(
+        id=next_id,
+        rings=world_rings,
+        height_m=height,
+        style=style,
+        shape=kind,
+        roof_type=roof_type,
+        ridge_axis=ridge,
+        roof_rgb=roof_rgb,
+        facade_rgb=facade,
+        clutter=clutter,
+        floor_m=float(rng.uniform(2.9, 4.0)),
+        glass=glass,
+    )
+    return bld, lbox
+
+
+def _scatter_trees(
+    rng: np.random.Generator,
+    block: Rect,
+    avoid: List[Rect],
+    density: float,
+    px: float,
+    palette: Palette,
+    to_world,
+) -> List[Tree]:
+    area_m2 = (block[2] - block[0]) * (block[3] - block[1]) / (px * px)
+    n = int(rng.poisson(area_m2 / 100.0 * density * 0.25))
+    if n == 0:
+        return []
+    radius = rng.uniform(1.5, 5.0, n) * px
+    xy = np.stack([rng.uniform(block[0], block[2], n), rng.uniform(block[1], block[3], n)], axis=1)
+    ok = np.ones(n, dtype=bool)
+    for b in avoid:
+        ok &= ~(
+            (xy[:, 0] > b[0] - radius)
+            & (xy[:, 0] < b[2] + radius)
+            & (xy[:, 1] > b[1] - radius)
+            & (xy[:, 1] < b[3] + radius)
+        )
+    world = to_world(xy)
+    heights = rng.uniform(4.0, 14.0, n)
+    tones = rng.uniform(0.75, 1.25, n)
+    out = []
+    for k in np.flatnonzero(ok):
+        rgb = tuple(float(c) for c in np.clip(np.asarray(palette.tree_rgb) * tones[k], 0, 1))
+        out.append(Tree((float(world[k, 0]), float(world[k, 1])), float(radius[k]), float(heights[k]), rgb))
+    return out
+
+
+def _car(
+    rng: np.random.Generator, x: float, y: float, along_x: bool, px: float, palette: Palette, to_world
+) -> Patch:
+    ln = rng.uniform(4.0, 5.2) * px / 2
+    wd = rng.uniform(1.7, 2.0) * px / 2
+    quad = (
+        _rect_quad(x - ln, y - wd, x + ln, y + wd) if along_x else _rect_quad(x - wd, y - ln, x + wd, y + ln)
+    )
+    rgb = palette.car_rgbs[int(rng.integers(len(palette.car_rgbs)))]
+    return Patch(to_world(quad), "car", rgb)
+
+
+def _street_cars(rng, s, w, span, vertical, px, palette, to_world, touches) -> List[Patch]:
+    n = int(rng.poisson((span[1] - span[0]) / (35.0 * px)))
+    out = []
+    for _ in range(n):
+        t = rng.uniform(*span)
+        lane = (w / 4) * (1 if rng.random() < 0.5 else -1)
+        c = (
+            _car(rng, s + lane, t, False, px, palette, to_world)
+            if vertical
+            else _car(rng, t, s + lane, True, px, palette, to_world)
+        )
+        if touches(c.quad):
+            out.append(c)
+    return out
+
+
+def _parking_cars(rng, block: Rect, px: float, palette: Palette, to_world) -> List[Patch]:
+    out = []
+    fill = rng.uniform(0.3, 0.9)
+    y = block[1] + 3.5 * px
+    while y < block[3] - 3.5 * px:
+        x = block[0] + 2.0 * px
+        while x < block[2] - 2.0 * px:
+            if rng.random() < fill:
+                out.append(_car(rng, x, y, False, px, palette, to_world))
+            x += 2.6 * px
+        y += 7.0 * px
+    return out
+
+
+def style_stats(layout: Layout) -> Dict[str, int]:
+    """Building counts per shape (for reports)."""
+    out: Dict[str, int] = {}
+    for b in layout.buildings:
+        out[b.shape] = out.get(b.shape, 0) + 1
+    return out

@@ -1,0 +1,679 @@
+"""Scene model (view, sun, look, layout) and the window renderer.
+
+The renderer draws a window ``(row0, col0, height, width)`` of the scene in scene pixel coordinates;
+:func:`render_window` with the full image gives the in-memory scene, blocks of it give large scenes
+(the texture noise is a function of global pixel position, so blocks have no seams). Drawing order:
+ground (texture, blocks, roads, cars), cast shadows, trees, then buildings far-to-near from the
+sensor (painter's order), each as sensor-facing facades, then the roof, then rooftop clutter.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import List, Optional, Sequence, Tuple
+
+import cv2
+import numpy as np
+from affine import Affine
+
+from ..errors import InputError
+from ..geometry import (
+    ViewGeometry,
+    map_vector_to_pixel,
+    sensor_azimuth_from_offset_angle,
+)
+from .layout import Layout, LayoutBuilding, generate_layout
+from .noise import fractal_noise
+from .spec import UINT16_MAX_VALUE, SceneSpec, max_height_m, utm_zone
+
+#: Codes of the optional class buffer (``Scene.class_map``).
+CLASS_GROUND, CLASS_ROAD, CLASS_TREE, CLASS_SHADOW, CLASS_FACADE, CLASS_ROOF, CLASS_CAR = range(7)
+
+_SHIFT = 4
+_ONE = 1 << _SHIFT
+Window = Tuple[int, int, int, int]  # row0, col0, height, width
+
+
+@dataclass(frozen=True)
+class Look:
+    """Photometric domain randomisation of one scene (all drawn from the seed)."""
+
+    ambient_rgb: Tuple[float, float, float]  # sky light in shadow, fraction of full light
+    exposure: float
+    cast_rgb: Tuple[float, float, float]
+    haze: float
+    haze_rgb: Tuple[float, float, float]
+    gamma: float
+    blur_sigma_px: float
+    noise_dn: float  # sensor noise std in 8-bit DN
+    texture_amp: float
+    grain_amp: float
+    grass_rgb: Tuple[float, float, float]
+    soil_rgb: Tuple[float, float, float]
+    vegetation: float  # 0 = bare/urban ground, 1 = lush
+    facade_gain: float
+    window_contrast: float
+
+    @classmethod
+    def random(cls, rng: np.random.Generator, clean: bool) -> Look:
+        amb = rng.uniform(0.22, 0.5)
+        tint = np.array([0.92, 1.0, 1.12]) * rng.uniform(0.95, 1.05, 3)
+        grass = np.array([0.22, 0.36, 0.15]) * rng.uniform(0.8, 1.25) + rng.normal(0, 0.03, 3)
+        soil = np.array([0.50, 0.45, 0.36]) * rng.uniform(0.8, 1.2) + rng.normal(0, 0.03, 3)
+        look = cls(
+            ambient_rgb=tuple(float(v) for v in np.clip(amb * tint, 0.1, 0.7)),
+            exposure=float(rng.uniform(0.8, 1.2)),
+            cast_rgb=tuple(float(v) for v in rng.uniform(0.9, 1.1, 3)),
+            haze=float(rng.uniform(0.0, 0.12)),
+            haze_rgb=tuple(
+                float(v) for v in np.clip(np.array([0.7, 0.74, 0.8]) + rng.normal(0, 0.03, 3), 0, 1)
+            ),
+            gamma=float(rng.uniform(0.8, 1.25)),
+            blur_sigma_px=float(rng.uniform(0.35, 1.3)),
+            noise_dn=float(rng.uniform(0.5, 4.0)),
+            texture_amp=float(rng.uniform(0.08, 0.3)),
+            grain_amp=float(rng.uniform(0.02, 0.09)),
+            grass_rgb=tuple(float(v) for v in np.clip(grass, 0.05, 0.9)),
+            soil_rgb=tuple(float(v) for v in np.clip(soil, 0.05, 0.9)),
+            vegetation=float(rng.uniform(0.1, 0.9)),
+            facade_gain=float(rng.uniform(0.75, 1.15)),
+            window_contrast=float(rng.uniform(0.55, 0.85)),
+        )
+        if clean:
+            look = cls(
+                **{
+                    **look.__dict__,
+                    "haze": 0.0,
+                    "blur_sigma_px": 0.0,
+                    "noise_dn": 0.0,
+                    "texture_amp": 0.0,
+                    "grain_amp": 0.0,
+                    "exposure": 1.0,
+                    "cast_rgb": (1.0, 1.0, 1.0),
+                    "gamma": 1.0,
+                }
+            )
+        return look
+
+
+@dataclass
+class SceneModel:
+    """Everything needed to render any window of a scene, computed once from a :class:`SceneSpec`."""
+
+    spec: SceneSpec
+    view: ViewGeometry
+    sun_azimuth_deg: float
+    sun_elevation_deg: float
+    transform: Affine
+    crs: str
+    look: Look
+    layout: Layout
+    px_per_m_height: Tuple[float, float]  # offset (dx, dy) px per metre of height
+    shadow_per_m: Tuple[float, float]  # shadow (dx, dy) px per metre of height
+    offsets: np.ndarray  # [N, 2] offsets px (per layout building)
+    influence: np.ndarray  # [N, 4] x0 y0 x1 y1 of footprint + roof + shadow, px
+    order: np.ndarray  # painter's order (far from the sensor first)
+    seed_key: int
+
+    @property
+    def shape(self) -> Tuple[int, int]:
+        return self.spec.shape
+
+    @property
+    def transform_linear(self) -> np.ndarray:
+        """2x2 matrix mapping pixel vectors to map vectors (east, north)."""
+        t = self.transform
+        return np.array([[t.a, t.b], [t.d, t.e]])
+
+    @property
+    def sensor_azimuth_deg(self) -> float:
+        return float(sensor_azimuth_from_offset_angle(self.view.offset_angle_deg, self.transform))
+
+    # light factors -------------------------------------------------------------------------------
+    def sun_light(self) -> float:
+        """Direct light on a horizontal surface (fraction), added to the ambient light."""
+        return math.sin(math.radians(self.sun_elevation_deg))
+
+    def horizontal_rgb(self, rgb) -> np.ndarray:
+        """Linear colour of a sunlit horizontal surface of albedo ``rgb``."""
+        amb = np.asarray(self.look.ambient_rgb)
+        return np.asarray(rgb) * (amb + (1.0 - amb) * self.sun_light())
+
+    def to_display(self, linear: np.ndarray) -> np.ndarray:
+        """Map linear colours ``[..., C]`` through the look (exposure, cast, haze, gamma) to DN of the output dtype.
+
+        Band handling follows ``spec.bands``; the sensor noise is not included. Used by the renderer and
+        by tests that check the colour of a rendered surface.
+        """
+        lin = np.asarray(linear, dtype=np.float32)
+        lin = _apply_look_linear(lin, self.look, self.spec.bands)
+        return _encode(lin, self.look.gamma, self._dn_max())
+
+    def _dn_max(self) -> float:
+        return float(UINT16_MAX_VALUE if self.spec.dtype == "uint16" else 255)
+
+
+# -------------------------------------------------------------------------------------------------
+# model construction
+# -------------------------------------------------------------------------------------------------
+
+
+def _origin(rng: np.random.Generator, crs: str, gsd: float) -> Tuple[float, float]:
+    _zone, north = utm_zone(crs)
+    x = rng.uniform(250_000.0, 750_000.0)
+    y = rng.uniform(2_300_000.0, 5_500_000.0) if north else rng.uniform(6_000_000.0, 9_500_000.0)
+    return float(np.round(x / gsd) * gsd), float(np.round(y / gsd) * gsd)
+
+
+def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, float]]] = None) -> SceneModel:
+    """Draw the view, sun, look and city layout of ``spec`` (deterministic for its seed).
+
+    ``footprints``: optional ``[(polygon, height_m), ...]`` (shapely polygons in pixel coordinates)
+    that replace the generated buildings (ground, roads and trees stay); for tests and custom scenes.
+    Their footprints must not overlap.
+    """
+    spec = spec.validated()
+    h_img, w_img = spec.shape
+    ss = np.random.SeedSequence(int(spec.seed))
+    rng_view, rng_layout, rng_look = (np.random.default_rng(s) for s in ss.spawn(3))
+    offset_angle = (
+        float(rng_view.uniform(0, 360)) if spec.offset_angle_deg is None else float(spec.offset_angle_deg)
+    )
+    sun_az = float(rng_view.uniform(0, 360)) if spec.sun_azimuth_deg is None else float(spec.sun_azimuth_deg)
+    sun_el = (
+        float(rng_view.uniform(32, 72)) if spec.sun_elevation_deg is None else float(spec.sun_elevation_deg)
+    )
+    gsd = float(spec.gsd_m)
+    origin = spec.origin if spec.origin is not None else _origin(rng_view, spec.crs, gsd)
+    transform = Affine(gsd, 0.0, float(origin[0]), 0.0, -gsd, float(origin[1]))
+    view = ViewGeometry(float(spec.off_nadir_deg), float(offset_angle % 360.0), gsd)
+    per_m = view.offset_px(1.0)
+    bearing = math.radians(sun_az + 180.0)
+    shadow_map = np.array([math.sin(bearing), math.cos(bearing)]) / math.tan(math.radians(sun_el))
+    shadow_per_m = map_vector_to_pixel(shadow_map, transform)
+
+    # layout region: the image grown on the sides from which leaning roofs and shadows reach into it
+    hmax = max_height_m(spec.style) * 2.0  # landmark outliers are clipped to the style max; x2 is safe
+    reach = np.array([[0.0, 0.0], per_m * hmax, shadow_per_m * hmax])
+    grow_lo = np.maximum(0.0, reach.max(axis=0)) + 8.0
+    grow_hi = np.maximum(0.0, -reach.min(axis=0)) + 8.0
+    keep = (-grow_lo[0], -grow_lo[1], w_img + grow_hi[0], h_img + grow_hi[1])
+    layout = generate_layout(rng_layout, spec.style, gsd, keep, keep, detail=not spec.clean)
+    if footprints is not None:
+        layout.buildings = [
+            _custom_building(k, poly, hgt, layout, rng_layout, spec.style)
+            for k, (poly, hgt) in enumerate(footprints)
+        ]
+
+    # per-building view quantities; drop buildings that cannot affect the image
+    hs = np.array([b.height_m for b in layout.buildings], dtype=np.float64)
+    offsets = view.offset_px(hs).reshape(-1, 2)
+    infl = np.zeros((len(hs), 4))
+    for i, b in enumerate(layout.buildings):
+        ext = b.rings[0]
+        lo = ext.min(axis=0)
+        hi = ext.max(axis=0)
+        sh = shadow_per_m * b.height_m
+        ends = np.array([[0.0, 0.0], offsets[i], sh])
+        infl[i, :2] = lo + ends.min(axis=0) - 1.0
+        infl[i, 2:] = hi + ends.max(axis=0) + 1.0
+    inside = (infl[:, 2] > 0) & (infl[:, 0] < w_img) & (infl[:, 3] > 0) & (infl[:, 1] < h_img)
+    idx = np.flatnonzero(inside)
+    layout.buildings = [layout.buildings[i] for i in idx]
+    for new_id, b in enumerate(layout.buildings, start=1):
+        b.id = new_id
+    offsets = offsets[idx]
+    infl = infl[idx]
+    hs = hs[idx]
+    # painter's order: a surface point nearer to the sensor sits at a smaller ground position along the
+    # offset direction (roofs lean away from the sensor), so draw larger projections first.
+    u = np.asarray(view.offset_unit)
+    if len(layout.buildings):
+        cent = np.array([b.rings[0].mean(axis=0) for b in layout.buildings])
+        key = cent @ u
+        order = np.lexsort((np.arange(len(key)), -key))
+    else:
+        order = np.zeros(0, dtype=np.int64)
+    look = Look.random(rng_look, spec.clean)
+    return SceneModel(
+        spec=spec,
+        view=view,
+        sun_azimuth_deg=sun_az % 360.0,
+        sun_elevation_deg=sun_el,
+        transform=transform,
+        crs=str(spec.crs).upper(),
+        look=look,
+        layout=layout,
+        px_per_m_height=(float(per_m[0]), float(per_m[1])),
+        shadow_per_m=(float(shadow_per_m[0]), float(shadow_per_m[1])),
+        offsets=offsets,
+        influence=infl,
+        order=order,
+        seed_key=int(ss.generate_state(1, dtype=np.uint32)[0]),
+    )
+
+
+def _custom_building(k: int, poly, height_m: float, layout: Layout, rng: np.random.Generator, style: str):
+    from .layout import LayoutBuilding, Palette
+
+    if not (float(height_m) > 0.0):
+        raise InputError(f"footprint {k}: height_m={height_m}; give a positive height in metres")
+    if poly.is_empty or not poly.is_valid or poly.geom_type != "Polygon":
+        raise InputError(f"footprint {k} is not a valid polygon; give a shapely Polygon in pixel coordinates")
+    pal = Palette.random(rng, style)
+    facade, glass = pal.facade(rng)
+    rings = [np.asarray(poly.exterior.coords, dtype=np.float64)[:-1]]
+    rings += [np.asarray(r.coords, dtype=np.float64)[:-1] for r in poly.interiors]
+    return LayoutBuilding(
+        id=k + 1,
+        rings=rings,
+        height_m=float(height_m),
+        style=style,
+        shape="custom",
+        roof_type="flat",
+        ridge_axis=None,
+        roof_rgb=pal.roof(rng, style),
+        facade_rgb=facade,
+        glass=glass,
+    )
+
+
+# -------------------------------------------------------------------------------------------------
+# drawing helpers
+# -------------------------------------------------------------------------------------------------
+
+_POOL_SIZE = 1 << 22
+_POOL: List[np.ndarray] = []
+
+
+def _noise_pool() -> np.ndarray:
+    """A fixed pool of standard normal float32 values; windows take seeded slices (fast, deterministic)."""
+    if not _POOL:
+        _POOL.append(np.random.default_rng(20240613).standard_normal(_POOL_SIZE, dtype=np.float32))
+    return _POOL[0]
+
+
+def _pool_noise(shape: Tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Standard normal noise of ``shape`` from seeded slices of the pool."""
+    pool = _noise_pool()
+    n = int(np.prod(shape))
+    parts = []
+    left = n
+    while left > 0:
+        k = min(left, _POOL_SIZE // 2)
+        off = int(rng.integers(0, _POOL_SIZE - k))
+        parts.append(pool[off : off + k])
+        left -= k
+    flat = parts[0] if len(parts) == 1 else np.concatenate(parts)
+    return flat.reshape(shape)
+
+
+class _Canvas:
+    """Float image plus optional class / id buffers for one padded window."""
+
+    def __init__(self, r0: int, c0: int, h: int, w: int, buffers: bool) -> None:
+        self.r0, self.c0, self.h, self.w = r0, c0, h, w
+        self.img = np.zeros((h, w, 3), dtype=np.float32)
+        self.cls = np.zeros((h, w), dtype=np.uint8) if buffers else None
+        self.ids = np.zeros((h, w), dtype=np.int32) if buffers else None
+        self.origin = np.array([c0 + 0.5, r0 + 0.5])
+
+    def fx(self, pts: np.ndarray) -> np.ndarray:
+        """Scene px -> OpenCV fixed-point coordinates (pixel centres at integers)."""
+        return np.round((np.asarray(pts, dtype=np.float64) - self.origin) * _ONE).astype(np.int32)
+
+    def fill_fx(
+        self, pts: List[np.ndarray], rgb, cls: Optional[int] = None, bid: int = 0, convex: bool = False
+    ) -> None:
+        """Fill fixed-point polygons (one polygon with holes, even-odd rule) or a convex polygon."""
+        color = (float(rgb[0]), float(rgb[1]), float(rgb[2]))
+        if convex:
+            cv2.fillConvexPoly(self.img, pts[0], color, cv2.LINE_8, _SHIFT)
+        else:
+            cv2.fillPoly(self.img, pts, color, cv2.LINE_8, shift=_SHIFT)
+        if self.cls is not None and cls is not None:
+            if convex:
+                cv2.fillConvexPoly(self.cls, pts[0], int(cls), cv2.LINE_8, _SHIFT)
+                cv2.fillConvexPoly(self.ids, pts[0], int(bid), cv2.LINE_8, _SHIFT)
+            else:
+                cv2.fillPoly(self.cls, pts, int(cls), cv2.LINE_8, shift=_SHIFT)
+                cv2.fillPoly(self.ids, pts, int(bid), cv2.LINE_8, shift=_SHIFT)
+
+
+def _ring_area(r: np.ndarray) -> float:
+    x, y = r[:, 0], r[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
+
+
+def outward_normals(rings: List[np.ndarray]) -> List[Tuple[np.ndarray, np.ndarray]]:
+    """Per ring: outward unit normals ``[E, 2]`` (away from the solid; holes point into the hole) and edge lengths."""
+    out = []
+    for k, r in enumerate(rings):
+        sgn = np.sign(_ring_area(r)) * (1.0 if k == 0 else -1.0)
+        d = np.roll(r, -1, axis=0) - r
+        n = np.stack([d[:, 1], -d[:, 0]], axis=1) * sgn
+        ln = np.hypot(n[:, 0], n[:, 1])
+        out.append((n / np.maximum(ln, 1e-12)[:, None], ln))
+    return out
+
+
+def _sweep_fill(mask: np.ndarray, pts0: List[np.ndarray], dv: np.ndarray) -> None:
+    """Fill the area swept by fixed-point polygon ``pts0`` translated by ``dv`` (start, end and edge quads)."""
+    cv2.fillPoly(mask, pts0, 1.0, cv2.LINE_8, shift=_SHIFT)
+    if not dv.any():
+        return
+    cv2.fillPoly(mask, [p + dv for p in pts0], 1.0, cv2.LINE_8, shift=_SHIFT)
+    for p in pts0:
+        q = np.roll(p, -1, axis=0)
+        for quad in np.stack([p, q, q + dv, p + dv], axis=1):
+            cv2.fillConvexPoly(mask, quad, 1.0, cv2.LINE_8, _SHIFT)
+
+
+def _gray3(a: np.ndarray) -> np.ndarray:
+    return cv2.cvtColor(a, cv2.COLOR_GRAY2BGR)
+
+
+# -------------------------------------------------------------------------------------------------
+# the renderer
+# -------------------------------------------------------------------------------------------------
+
+
+def render_window(model: SceneModel, window: Window, buffers: bool = False):
+    """Render ``window`` of the scene. Returns ``(image, class_map, id_map)``.
+
+    ``image`` is ``[h, w, C]`` in the spec's dtype and bands; the buffers are ``None`` unless
+    ``buffers`` (class codes ``CLASS_*`` and building ids of visible roofs and facades).
+    """
+    r0, c0, h, w = (int(v) for v in window)
+    look = model.look
+    spec = model.spec
+    pad = 0 if look.blur_sigma_px <= 0 else int(math.ceil(3.0 * look.blur_sigma_px)) + 1
+    cv_ = _Canvas(r0 - pad, c0 - pad, h + 2 * pad, w + 2 * pad, buffers)
+    win = (cv_.r0, cv_.c0, cv_.h, cv_.w)
+    key = model.seed_key
+    gsd = model.view.gsd_m
+    rng = np.random.default_rng([key, 11, r0 & 0xFFFFFFFF, c0 & 0xFFFFFFFF])
+
+    # ground (sunlit albedo): grass / soil mix, flat patches (yards, parks, roads, parking), cars
+    amb = np.asarray(look.ambient_rgb, dtype=np.float64)
+    gl = amb + (1.0 - amb) * model.sun_light()
+    soil = np.asarray(look.soil_rgb) * gl
+    if spec.clean:
+        cv_.img[:] = soil.astype(np.float32)
+    else:
+        veg = fractal_noise(win, 40.0 / gsd, key + 1, 2)
+        veg = np.clip((veg - np.float32((1.0 - look.vegetation) * 0.7)) * np.float32(3.0), 0.0, 1.0)
+        diff = np.asarray(look.grass_rgb) * gl - soil
+        cv2.multiply(_gray3(veg), tuple(float(v) for v in diff) + (0.0,), dst=cv_.img)
+        cv2.add(cv_.img, tuple(float(v) for v in soil) + (0.0,), dst=cv_.img)
+    for p in model.layout.patches:
+        cls = CLASS_ROAD if p.kind in ("road", "sidewalk", "parking") else CLASS_GROUND
+        cv_.fill_fx([cv_.fx(p.quad)], np.asarray(p.rgb) * gl, cls, 0, convex=True)
+    for car in model.layout.cars:
+        cv_.fill_fx([cv_.fx(car.quad)], np.asarray(car.rgb) * gl, CLASS_CAR, 0, convex=True)
+
+    # cast shadows on the ground (sky light only), from buildings and trees
+    sel = _select(model, win)
+    fx_rings = {int(i): [cv_.fx(r) for r in model.layout.buildings[i].rings] for i in sel}
+    sh_vec = np.asarray(model.shadow_per_m)
+    shadow = np.zeros((cv_.h, cv_.w), dtype=np.float32)
+    for i in sel:
+        b = model.layout.buildings[i]
+        _sweep_fill(shadow, fx_rings[int(i)], np.round(sh_vec * b.height_m * _ONE).astype(np.int32))
+    trees = _trees_in(model, win)
+    for t in trees:
+        c = np.asarray(t.xy) + sh_vec * t.height_m * 0.6
+        cv2.circle(
+            shadow,
+            tuple(int(v) for v in cv_.fx(c)),
+            int(round(t.radius_px * _ONE)),
+            1.0,
+            -1,
+            cv2.LINE_8,
+            _SHIFT,
+        )
+    k = 1.0 - amb / gl  # darkening per band
+    m = np.array([[-k[0], 1.0], [-k[1], 1.0], [-k[2], 1.0]], dtype=np.float32)
+    cv2.multiply(cv_.img, cv2.transform(shadow[..., None], m), dst=cv_.img)
+    if buffers:
+        cv_.cls[shadow > 0] = CLASS_SHADOW
+
+    # trees: crown displaced by its own parallax, a lit highlight toward the sun
+    per_m = np.asarray(model.px_per_m_height)
+    sun_px = -sh_vec / (np.hypot(*sh_vec) + 1e-12)
+    for t in trees:
+        c = np.asarray(t.xy) + per_m * t.height_m * 0.8
+        rgb = np.asarray(t.rgb) * gl
+        cc = tuple(int(v) for v in cv_.fx(c))
+        rr = int(round(t.radius_px * _ONE))
+        cv2.circle(cv_.img, cc, rr, tuple(float(v) for v in rgb * 0.8), -1, cv2.LINE_8, _SHIFT)
+        hi_c = tuple(int(v) for v in cv_.fx(c + sun_px * t.radius_px * 0.3))
+        cv2.circle(cv_.img, hi_c, int(rr * 0.6), tuple(float(v) for v in rgb * 1.15), -1, cv2.LINE_8, _SHIFT)
+        if buffers:
+            cv2.circle(cv_.cls, cc, rr, CLASS_TREE, -1, cv2.LINE_8, _SHIFT)
+            cv2.circle(cv_.ids, cc, rr, 0, -1, cv2.LINE_8, _SHIFT)
+
+    # buildings, far from the sensor first
+    u = np.asarray(model.view.offset_unit)
+    for i in sel:
+        _draw_building(
+            cv_, model, model.layout.buildings[i], fx_rings[int(i)], model.offsets[i], u, sh_vec, gl
+        )
+
+    # surface texture and grain (one multiplicative field), optics blur
+    img = cv_.img
+    if look.texture_amp > 0 or look.grain_amp > 0:
+        f = fractal_noise(win, 6.0 / gsd, key + 2, 2)
+        f = f * np.float32(2.0 * look.texture_amp) + np.float32(1.0 - look.texture_amp)
+        if look.grain_amp > 0:
+            f += _pool_noise(f.shape, rng) * np.float32(look.grain_amp)
+        cv2.multiply(img, _gray3(f), dst=img)
+    if look.blur_sigma_px > 0:
+        img = cv2.GaussianBlur(img, (0, 0), look.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+    img = img[pad : pad + h, pad : pad + w]
+
+    # sensor: exposure, colour cast, haze, bands, gamma, noise, quantisation
+    img = _apply_look_linear(img, look, spec.bands)
+    dn_max = model._dn_max()
+    out = _encode(img, look.gamma, dn_max)
+    if look.noise_dn > 0:
+        out += _pool_noise(out.shape, rng) * np.float32(look.noise_dn * dn_max / 255.0)
+    np.clip(out, 0, dn_max, out=out)
+    out += np.float32(0.5)
+    out = out.astype(np.uint16 if spec.dtype == "uint16" else np.uint8)
+    cls = ids = None
+    if buffers:
+        cls = cv_.cls[pad : pad + h, pad : pad + w].copy()
+        ids = cv_.ids[pad : pad + h, pad : pad + w].copy()
+    return out, cls, ids
+
+
+_LUT_SIZE = 4096
+
+
+def _apply_look_linear(lin: np.ndarray, look: Look, bands: str) -> np.ndarray:
+    """Exposure, colour cast and haze (and the panchromatic band sum), as one per-pixel affine map."""
+    gain = np.asarray(look.cast_rgb) * look.exposure * (1.0 - look.haze)
+    haze = np.asarray(look.haze_rgb) * look.haze
+    if bands == "pan":
+        wts = np.array([0.25, 0.6, 0.15])
+        mat = np.concatenate([wts * gain, [float(wts @ haze)]])[None, :]
+    else:
+        mat = np.concatenate([np.diag(gain), haze[:, None]], axis=1)
+    lin = np.asarray(lin, dtype=np.float32)
+    shape = lin.shape
+    x = lin.reshape(-1, 1, 3) if lin.ndim != 3 else lin
+    out = cv2.transform(x, mat.astype(np.float32))
+    if out.ndim == 2:
+        out = out[..., None]
+    return out.reshape(shape[:-1] + (out.shape[-1],))
+
+
+def _encode(lin: np.ndarray, gamma: float, dn_max: float) -> np.ndarray:
+    """Linear 0..1 -> display DN (float32) through a gamma curve (LUT on 4096 levels)."""
+    table = (np.linspace(0.0, 1.0, _LUT_SIZE, dtype=np.float64) ** (1.0 / gamma) * dn_max).astype(np.float32)
+    idx = lin * np.float32(_LUT_SIZE - 1)
+    idx += np.float32(0.5)
+    np.clip(idx, 0, _LUT_SIZE - 1, out=idx)
+    return np.take(table, idx.astype(np.uint16))
+
+
+def _select(model: SceneModel, win: Window) -> np.ndarray:
+    r0, c0, h, w = win
+    f = model.influence
+    if len(f) == 0:
+        return np.zeros(0, dtype=np.int64)
+    hit = (f[:, 2] > c0) & (f[:, 0] < c0 + w) & (f[:, 3] > r0) & (f[:, 1] < r0 + h)
+    return model.order[hit[model.order]]
+
+
+def _trees_in(model: SceneModel, win: Window):
+    r0, c0, h, w = win
+    per_m = np.asarray(model.px_per_m_height)
+    sh = np.asarray(model.shadow_per_m)
+    grow = max(np.hypot(*per_m), np.hypot(*sh))
+    out = []
+    for t in model.layout.trees:
+        reach = t.radius_px + t.height_m * grow + 2
+        if c0 - reach < t.xy[0] < c0 + w + reach and r0 - reach < t.xy[1] < r0 + h + reach:
+            out.append(t)
+    return out
+
+
+def _draw_building(
+    cv_: _Canvas,
+    model: SceneModel,
+    b: LayoutBuilding,
+    pts: List[np.ndarray],
+    v: np.ndarray,
+    u: np.ndarray,
+    sh_vec: np.ndarray,
+    gl: np.ndarray,
+) -> None:
+    look = model.look
+    h = b.height_m
+    dv = np.round(v * _ONE).astype(np.int32)
+    mag = float(np.hypot(*v))
+    amb = np.asarray(look.ambient_rgb)
+    if mag * _ONE >= 1.0:
+        # sensor-facing walls (outward normal against the offset), far ones first
+        az = math.radians(model.sun_azimuth_deg)
+        cos_el = math.cos(math.radians(model.sun_elevation_deg))
+        lin = np.asarray(model.transform_linear)
+        walls = []
+        for ring, rpts, (n, ln) in zip(b.rings, pts, outward_normals(b.rings)):
+            vis = np.flatnonzero(n @ u < -1e-9)
+            if not len(vis):
+                continue
+            n_map = n[vis] @ lin.T
+            n_map /= np.hypot(n_map[:, 0], n_map[:, 1])[:, None] + 1e-12
+            cos_inc = np.maximum(0.0, (n_map[:, 0] * math.sin(az) + n_map[:, 1] * math.cos(az)) * cos_el)
+            e_idx = (vis + 1) % len(ring)
+            depth = 0.5 * (ring[vis] + ring[e_idx]) @ u
+            for j, kk in enumerate(vis):
+                walls.append(
+                    (
+                        float(depth[j]),
+                        ring[kk],
+                        ring[e_idx[j]],
+                        rpts[kk],
+                        rpts[e_idx[j]],
+                        float(cos_inc[j]),
+                        float(ln[kk]),
+                    )
+                )
+        walls.sort(key=lambda t: -t[0])
+        spacing = b.floor_m * mag / h
+        base = np.asarray(b.facade_rgb) * look.facade_gain
+        for _d, a, e, pa, pe, ci, ln in walls:
+            rgb = base * (amb + (1.0 - amb) * ci)
+            if b.glass:
+                rgb = rgb * (0.85 + 0.3 * ((b.id * 7 + int(ln)) % 5) / 4.0)
+            cv_.fill_fx([np.stack([pa, pe, pe + dv, pa + dv])], rgb, CLASS_FACADE, b.id, convex=True)
+            if not model.spec.clean and spacing >= 3.0:
+                _floor_lines(cv_, a, e, v, h, b.floor_m, rgb * look.window_contrast, ln, mag)
+    # roof
+    roof_pts = [p + dv for p in pts]
+    light_rgb = np.asarray(b.roof_rgb) * gl
+    if b.roof_type == "gable" and b.ridge_axis is not None:
+        _gable(cv_, model, b, b.rings[0] + v, b.ridge_axis + v)
+    else:
+        cv_.fill_fx(roof_pts, light_rgb, CLASS_ROOF, b.id)
+        if not model.spec.clean and h > 8.0 and (b.id % 3) != 0:
+            cv2.polylines(
+                cv_.img, roof_pts, True, tuple(float(c) for c in light_rgb * 0.78), 1, cv2.LINE_8, _SHIFT
+            )
+    # rooftop clutter: shadow on the roof (when it stays on the roof), sensor-facing sides, top
+    if b.clutter:
+        per_m = np.asarray(model.px_per_m_height)
+        ext = roof_pts[0].reshape(-1, 1, 2).astype(np.float32) / _ONE
+        shadow_rgb = np.asarray(b.roof_rgb) * amb
+        for box in b.clutter:
+            base_q = cv_.fx(box.quad + v)
+            tip = base_q + np.round(sh_vec * box.height_m * _ONE).astype(np.int32)
+            if all(
+                cv2.pointPolygonTest(ext, (float(p[0]) / _ONE, float(p[1]) / _ONE), False) >= 0 for p in tip
+            ):
+                cv2.fillConvexPoly(
+                    cv_.img,
+                    cv2.convexHull(np.vstack([base_q, tip])),
+                    tuple(float(c) for c in shadow_rgb),
+                    cv2.LINE_8,
+                    _SHIFT,
+                )
+            top = base_q + np.round(per_m * box.height_m * _ONE).astype(np.int32)
+            cv2.fillConvexPoly(
+                cv_.img,
+                cv2.convexHull(np.vstack([base_q, top])),
+                tuple(float(c) for c in light_rgb * 0.8),
+                cv2.LINE_8,
+                _SHIFT,
+            )
+            cv_.fill_fx([top], light_rgb * box.tone, None, convex=True)
+
+
+def _floor_lines(cv_: _Canvas, a, e, v, h, floor_m, rgb, edge_len, mag) -> None:
+    """Floor bands and window columns on a wall (a, e: footprint edge; v: the building's offset)."""
+    n_floors = int(h / floor_m)
+    color = tuple(float(c) for c in rgb)
+    ts = (np.arange(1, n_floors) * floor_m / h)[:80]
+    if len(ts):
+        p0 = cv_.fx(a[None, :] + ts[:, None] * v)
+        p1 = cv_.fx(e[None, :] + ts[:, None] * v)
+        cv2.polylines(cv_.img, list(np.stack([p0, p1], axis=1)), False, color, 1, cv2.LINE_8, _SHIFT)
+    spacing_px = floor_m * mag / h
+    n_cols = int(edge_len / max(spacing_px, 3.0))
+    if 2 <= n_cols <= 120:
+        s = np.arange(1, n_cols) / n_cols
+        q0 = cv_.fx(a[None, :] + s[:, None] * (e - a))
+        q1 = cv_.fx(a[None, :] + s[:, None] * (e - a) + v)
+        cv2.polylines(cv_.img, list(np.stack([q0, q1], axis=1)), False, color, 1, cv2.LINE_8, _SHIFT)
+
+
+def _gable(cv_: _Canvas, model: SceneModel, b: LayoutBuilding, roof: np.ndarray, ridge: np.ndarray) -> None:
+    """Two roof planes split along the ridge, each lit by its own tilted normal (30 degree pitch)."""
+    d = ridge[1] - ridge[0]
+    d = d / (np.hypot(*d) + 1e-12)
+    perp = np.array([-d[1], d[0]])
+    side = (roof - ridge[0]) @ perp
+    amb = np.asarray(model.look.ambient_rgb)
+    pitch = math.radians(30.0)
+    az = math.radians(model.sun_azimuth_deg)
+    el = math.radians(model.sun_elevation_deg)
+    sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
+    lin = np.asarray(model.transform_linear)
+    for sgn in (1.0, -1.0):
+        corners = roof[side * sgn > 0]
+        if len(corners) < 2:
+            continue
+        pts = np.vstack([corners, ridge])
+        cen = pts.mean(axis=0)
+        quad = pts[np.argsort(np.arctan2(pts[:, 1] - cen[1], pts[:, 0] - cen[0]))]
+        n_h = lin @ (perp * sgn)
+        n_h = n_h / (np.hypot(*n_h) + 1e-12)
+        normal = np.array([n_h[0] * math.sin(pitch), n_h[1] * math.sin(pitch), math.cos(pitch)])
+        rgb = np.asarray(b.roof_rgb) * (amb + (1.0 - amb) * max(0.0, float(normal @ sun)))
+        cv_.fill_fx([cv_.fx(quad)], rgb, CLASS_ROOF, b.id, convex=True)
+    rgb = np.asarray(b.roof_rgb) * (amb + (1.0 - amb) * model.sun_light()) * 0.85
+    cv2.polylines(cv_.img, [cv_.fx(ridge)], False, tuple(float(c) for c in rgb), 1, cv2.LINE_8, _SHIFT)
