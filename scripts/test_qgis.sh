@@ -16,7 +16,8 @@ SYS_PY=${MLSBRN_QGIS_PYTHON:-/usr/bin/python3}
 APT_PACKAGES="qgis python3-qgis python3-rasterio python3-geopandas python3-opencv python3-venv"
 # pip packages for the venv; numpy<2 keeps pip from breaking Debian's numpy-1 builds of GDAL/rasterio/opencv;
 # Debian 12 ships shapely 1.8, the core needs shapely 2.0.
-PIP_PACKAGES=("numpy<2" "shapely>=2.0,<2.1" "onnxruntime" "tqdm" "pytest>=7")
+# onnx (< 1.18: numpy 1 wheels) builds the tests' oracle model.
+PIP_PACKAGES=("numpy<2" "shapely>=2.0,<2.1" "onnxruntime" "onnx<1.18" "tqdm" "pytest>=7")
 export QT_QPA_PLATFORM=offscreen
 
 have_qgis() {

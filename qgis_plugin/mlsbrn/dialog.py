@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any, Dict, Optional
 
-from qgis.core import QgsMapLayer, QgsMapLayerProxyModel, QgsProcessing
+from qgis.core import QgsMapLayer, QgsMapLayerProxyModel, QgsProcessing, QgsRasterLayer
 from qgis.gui import QgsFileWidget, QgsMapLayerComboBox
 from qgis.PyQt.QtCore import Qt
 from qgis.PyQt.QtWidgets import (
@@ -42,7 +42,7 @@ class ReconstructDialog(QDialog):
 
         self.layer_combo = QgsMapLayerComboBox(self)
         self.layer_combo.setFilters(RASTER_FILTER)
-        if layer is not None and layer.type() == QgsMapLayer.RasterLayer:
+        if isinstance(layer, QgsRasterLayer):
             self.layer_combo.setLayer(layer)
         form.addRow("Image layer", self.layer_combo)
 
@@ -76,14 +76,14 @@ class ReconstructDialog(QDialog):
         form.addRow("Footprints from", self.footprint_combo)
 
         self.output_widget = QgsFileWidget(self)
-        self.output_widget.setStorageMode(QgsFileWidget.SaveFile)
+        self.output_widget.setStorageMode(QgsFileWidget.StorageMode.SaveFile)
         self.output_widget.setFilter("GeoPackage (*.gpkg)")
         self.output_widget.lineEdit().setPlaceholderText("temporary GeoPackage")
         form.addRow("Buildings (GeoPackage)", self.output_widget)
 
         self.cityjson_check = QCheckBox("Also write CityJSON (LoD1.2)", self)
         self.cityjson_widget = QgsFileWidget(self)
-        self.cityjson_widget.setStorageMode(QgsFileWidget.SaveFile)
+        self.cityjson_widget.setStorageMode(QgsFileWidget.StorageMode.SaveFile)
         self.cityjson_widget.setFilter("CityJSON (*.city.json *.json)")
         self.cityjson_widget.setEnabled(False)
         self.cityjson_check.toggled.connect(self.cityjson_widget.setEnabled)
@@ -97,9 +97,11 @@ class ReconstructDialog(QDialog):
         self.problem_label.setVisible(bool(problem))
         layout.addWidget(self.problem_label)
         layout.addLayout(form)
-        self.buttons = QDialogButtonBox(QDialogButtonBox.Ok | QDialogButtonBox.Cancel, self)
-        self.buttons.button(QDialogButtonBox.Ok).setText("Run in background")
-        self.buttons.button(QDialogButtonBox.Ok).setEnabled(not problem)
+        self.buttons = QDialogButtonBox(
+            QDialogButtonBox.StandardButton.Ok | QDialogButtonBox.StandardButton.Cancel, self
+        )
+        self.buttons.button(QDialogButtonBox.StandardButton.Ok).setText("Run in background")
+        self.buttons.button(QDialogButtonBox.StandardButton.Ok).setEnabled(not problem)
         self.buttons.accepted.connect(self.accept)
         self.buttons.rejected.connect(self.reject)
         layout.addWidget(self.buttons)

@@ -18,7 +18,11 @@ from qgis.core import (
     QgsVectorLayer,
 )
 from qgis.PyQt.QtGui import QIcon
-from qgis.PyQt.QtWidgets import QAction
+
+try:  # Qt6 (QGIS 4)
+    from qgis.PyQt.QtGui import QAction
+except ImportError:  # Qt5
+    from qgis.PyQt.QtWidgets import QAction
 
 from . import deps
 from .provider import ICON_PATH, MlsbrnProvider
@@ -73,10 +77,10 @@ class MlsbrnPlugin:
     def report_missing(self) -> str:
         """Tell the user (message bar + log) what is missing and the command that installs it."""
         text = deps.message(self.missing)
-        QgsMessageLog.logMessage(text, LOG_TAG, Qgis.Warning)
+        QgsMessageLog.logMessage(text, LOG_TAG, Qgis.MessageLevel.Warning)
         bar = self.iface.messageBar()
         if bar is not None:
-            bar.pushMessage("MLS-BRN", text, Qgis.Warning, 0)
+            bar.pushMessage("MLS-BRN", text, Qgis.MessageLevel.Warning, 0)
         return text
 
     # -- dialog and background task ---------------------------------------------------------------------
@@ -117,13 +121,14 @@ class MlsbrnPlugin:
         name = f"Buildings ({os.path.splitext(os.path.basename(path))[0]})"
         layer = QgsVectorLayer(f"{path}|layername={BUILDINGS_LAYER}", name, "ogr")
         if not layer.isValid():
-            self._push(f"could not open the result {path}", Qgis.Critical)
+            self._push(f"could not open the result {path}", Qgis.MessageLevel.Critical)
             return None
         style_by_height(layer)
         QgsProject.instance().addMapLayer(layer)
         self.added_layers.append(layer)
         self._push(
-            f"{results.get('N_BUILDINGS', layer.featureCount())} buildings added from {path}", Qgis.Success
+            f"{results.get('N_BUILDINGS', layer.featureCount())} buildings added from {path}",
+            Qgis.MessageLevel.Success,
         )
         return layer
 
@@ -132,7 +137,7 @@ class MlsbrnPlugin:
         if hasattr(feedback, "textLog"):
             log = feedback.textLog().strip().splitlines()[-1:] or [""]
             log = log[0]
-        self._push(f"Reconstruction failed or was cancelled. {log}".strip(), Qgis.Critical)
+        self._push(f"Reconstruction failed or was cancelled. {log}".strip(), Qgis.MessageLevel.Critical)
 
     def _push(self, text: str, level: Any) -> None:
         QgsMessageLog.logMessage(text, LOG_TAG, level)

@@ -51,13 +51,17 @@ def style_by_height(
 def _set_3d_extrusion(layer: QgsVectorLayer, field: str) -> Optional[object]:
     """Extrude the footprints by ``field`` in QGIS's 3D map view (skipped where the 3D library is absent)."""
     try:
-        from qgis._3d import QgsAbstract3DSymbol, QgsPolygon3DSymbol, QgsVectorLayer3DRenderer
-        from qgis.core import QgsProperty
+        from qgis._3d import QgsPolygon3DSymbol, QgsVectorLayer3DRenderer
     except ImportError:
         return None
+    from qgis.core import QgsAbstract3DSymbol, QgsProperty
+
+    extrusion = getattr(QgsAbstract3DSymbol, "PropertyExtrusionHeight", None)
+    if extrusion is None:  # QGIS 4: scoped enum
+        extrusion = QgsAbstract3DSymbol.Property.ExtrusionHeight
     symbol = QgsPolygon3DSymbol()
     props = symbol.dataDefinedProperties()
-    props.setProperty(QgsAbstract3DSymbol.PropertyExtrusionHeight, QgsProperty.fromField(field))
+    props.setProperty(extrusion, QgsProperty.fromField(field))
     symbol.setDataDefinedProperties(props)
     renderer = QgsVectorLayer3DRenderer(symbol)
     layer.setRenderer3D(renderer)
