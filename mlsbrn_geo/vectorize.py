@@ -2,9 +2,10 @@
 
 A mask ``[M, M]`` covers the building box ``x1, y1, x2, y2`` (tile pixels): cell ``(i, j)`` covers
 ``[x1 + j*w/M, x1 + (j+1)*w/M] x [y1 + i*h/M, ...]``. It is resampled bilinearly (pixel-centre aligned)
-to a grid of about half a tile pixel, thresholded, and traced along pixel edges
-(``rasterio.features.shapes``), so that polygons follow the 0.5 iso-line to a fraction of a pixel.
-The largest connected part is kept with its holes; a light Douglas-Peucker pass removes the stair steps.
+to a grid of about half a tile pixel, thresholded and traced (OpenCV contours through the boundary
+cells, grown by half a cell to the cell edges), so that polygons follow the 0.5 iso-line to a fraction
+of a pixel. The largest connected part is kept with its holes; a light Douglas-Peucker pass removes
+the stair steps.
 """
 
 from __future__ import annotations
@@ -16,11 +17,10 @@ import cv2
 import numpy as np
 import shapely
 from affine import Affine
-from rasterio import features
-from shapely.geometry import Polygon, shape
+from shapely.geometry import Polygon
 
 #: Grid cells per tile pixel used when tracing masks.
-TRACE_UPSAMPLE = 2
+TRACE_UPSAMPLE = 4
 
 
 def mask_to_polygon(
@@ -41,16 +41,47 @@ def mask_to_polygon(
     binary = (grid >= threshold).astype(np.uint8)
     if not binary.any():
         return None
-    tr = Affine(bw / nw, 0.0, x1, 0.0, bh / nh, y1)
-    best, best_area = None, 0.0
-    for geom, val in features.shapes(binary, mask=binary.astype(bool), transform=tr, connectivity=4):
-        if val != 1:
+    contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+    if not contours:
+        return None
+    hier = hierarchy[0]
+    outers = [i for i in range(len(contours)) if hier[i][3] < 0]
+    best = max(outers, key=lambda i: cv2.contourArea(contours[i]) + len(contours[i]) * 1e-3)
+    sx, sy = bw / nw, bh / nh
+
+    def ring(c: np.ndarray) -> np.ndarray:
+        # contour through cell centres (grid units) -> tile pixels
+        xy = c.reshape(-1, 2).astype(np.float64) + 0.5
+        return np.column_stack([x1 + xy[:, 0] * sx, y1 + xy[:, 1] * sy])
+
+    shell = ring(contours[best])
+    holes = []
+    child = hier[best][2]
+    while child >= 0:
+        if len(contours[child]) >= 3:
+            holes.append(ring(contours[child]))
+        child = hier[child][0]
+    # The traced rings run through the centres of the boundary cells: grow by half a cell (mitred) to the
+    # cell edges; one-cell-thin parts trace as lines or points, which the buffer restores as well.
+    half = 0.5 * min(sx, sy)
+    if len(shell) >= 3:
+        base = Polygon(shell)
+        if not base.is_valid:
+            base = base.buffer(0)
+    elif len(shell) == 2:
+        base = shapely.LineString(shell)
+    else:
+        base = shapely.Point(shell[0])
+    best = base.buffer(half, join_style="mitre", mitre_limit=2.0)
+    for h in holes:
+        if len(h) < 3:
             continue
-        poly = shape(geom)
-        a = poly.area
-        if a > best_area:
-            best, best_area = poly, a
-    if best is None:
+        inner = Polygon(h).buffer(0).buffer(-half, join_style="mitre", mitre_limit=2.0)
+        if not inner.is_empty and inner.area >= min_hole_px:
+            best = best.difference(inner)
+    if best.geom_type == "MultiPolygon":
+        best = max(best.geoms, key=lambda g: g.area)
+    if best.is_empty or best.geom_type != "Polygon":
         return None
     holes = [r for r in best.interiors if Polygon(r).area >= min_hole_px]
     poly = Polygon(best.exterior, holes)
