@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import bisect
 from dataclasses import dataclass, field
-from typing import Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 
@@ -180,10 +180,13 @@ def _pick(rng: np.random.Generator, cum: List[float]) -> int:
 
 
 def _cum(weights) -> List[float]:
-    w = np.asarray(weights, dtype=np.float64)
-    c = np.cumsum(w / w.sum())
-    c[-1] = 1.0
-    return [float(v) for v in c]
+    total = float(sum(weights))
+    out, acc = [], 0.0
+    for w in weights:
+        acc += float(w) / total
+        out.append(acc)
+    out[-1] = 1.0
+    return out
 
 
 @dataclass
@@ -198,6 +201,10 @@ class Palette:
     park_rgb: Tuple[float, float, float]
     tree_rgb: Tuple[float, float, float]
     car_rgbs: List[Tuple[float, float, float]]
+
+    def __post_init__(self) -> None:
+        self._roof_cum = _cum(self.roof_weights)
+        self._facade_cum = _cum(self.facade_weights)
 
     @classmethod
     def random(cls, rng: np.random.Generator, style: str) -> Palette:
@@ -239,12 +246,12 @@ class Palette:
         )
 
     def roof(self, rng: np.random.Generator, style: str) -> Tuple[float, float, float]:
-        fam = self.roof_families[_pick(rng, _cum(self.roof_weights))]
+        fam = self.roof_families[_pick(rng, self._roof_cum)]
         base, amp = _ROOF_FAMILIES[fam]
         return _jitter_rgb(rng, base, amp)
 
     def facade(self, rng: np.random.Generator) -> Tuple[Tuple[float, float, float], bool]:
-        fam = self.facade_families[_pick(rng, _cum(self.facade_weights))]
+        fam = self.facade_families[_pick(rng, self._facade_cum)]
         base, amp = _FACADE_FAMILIES[fam]
         return _jitter_rgb(rng, base, amp), fam == "glass"
 
@@ -282,13 +289,13 @@ def generate_layout(
     style: str,
     gsd_m: float,
     region: Rect,
-    keep: Rect,
+    keep: Callable[[float], Rect],
     detail: bool = True,
 ) -> Layout:
     """Generate the city layout covering ``region`` (scene px); only objects that touch ``keep`` are kept.
 
-    ``keep`` is the area whose rendering or labels an object can affect (the caller passes the image
-    grown by the largest building lean and shadow, on the sides they come from).
+    ``keep(height_m)`` is the area in which an object of that height can affect the image (the caller
+    grows the image by the building lean and shadow of that height, on the sides they come from).
     """
     px = 1.0 / gsd_m  # pixels per metre
     if style == "suburb" or rng.random() < 0.4:
@@ -315,9 +322,10 @@ def generate_layout(
     wy = rng.uniform(*base.road_m, len(ys)) * px
     sidewalk = rng.uniform(1.0, 3.0) * px
 
-    kx0, ky0, kx1, ky1 = keep
+    low = keep(20.0)  # ground objects, trees, cars
 
-    def touches(pts: np.ndarray, grow: float = 0.0) -> bool:
+    def touches(pts: np.ndarray, grow: float = 0.0, rect: Rect = low) -> bool:
+        kx0, ky0, kx1, ky1 = rect
         return bool(
             pts[:, 0].max() + grow >= kx0
             and pts[:, 0].min() - grow <= kx1
@@ -413,6 +421,9 @@ def generate_layout(
     return Layout(buildings=buildings, patches=patches, trees=trees, cars=cars, grid_angle_deg=grid_angle)
 
 
+_SHAPE_CUM = {name: _cum(list(p.shapes.values())) for name, p in STYLE_PARAMS.items()}
+
+
 def _lot_building(
     rng: np.random.Generator,
     lot: Rect,
@@ -431,7 +442,7 @@ def _lot_building(
     if lw < 4 * px or lh < 4 * px or lw < 5 or lh < 5:
         return None
     names = list(p.shapes)
-    kind = names[_pick(rng, _cum([p.shapes[n] for n in names]))]
+    kind = names[_pick(rng, _SHAPE_CUM[style])]
     if kind in ("U", "courtyard") and min(lw, lh) < 24 * px:
         kind = "rect"
     w = lw * rng.uniform(*p.fill)

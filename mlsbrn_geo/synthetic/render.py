@@ -10,8 +10,8 @@ sensor (painter's order), each as sensor-facing facades, then the roof, then roo
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from dataclasses import dataclass, field
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -23,7 +23,8 @@ from ..geometry import (
     map_vector_to_pixel,
     sensor_azimuth_from_offset_angle,
 )
-from .layout import Layout, LayoutBuilding, generate_layout
+from .draw import BuildingDraw, draw_building, draw_shadow, prepare_building
+from .layout import Layout, generate_layout
 from .noise import fractal_noise
 from .spec import UINT16_MAX_VALUE, SceneSpec, max_height_m, utm_zone
 
@@ -115,6 +116,15 @@ class SceneModel:
     influence: np.ndarray  # [N, 4] x0 y0 x1 y1 of footprint + roof + shadow, px
     order: np.ndarray  # painter's order (far from the sensor first)
     seed_key: int
+    _draws: Dict[int, BuildingDraw] = field(default_factory=dict, repr=False)
+
+    def draw_list(self, i: int) -> BuildingDraw:
+        """The prepared draw list of layout building ``i`` (computed once, then cached)."""
+        bd = self._draws.get(i)
+        if bd is None:
+            bd = prepare_building(self, self.layout.buildings[i], self.offsets[i])
+            self._draws[i] = bd
+        return bd
 
     @property
     def shape(self) -> Tuple[int, int]:
@@ -194,12 +204,18 @@ def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, flo
     shadow_per_m = map_vector_to_pixel(shadow_map, transform)
 
     # layout region: the image grown on the sides from which leaning roofs and shadows reach into it
-    hmax = max_height_m(spec.style) * 2.0  # landmark outliers are clipped to the style max; x2 is safe
-    reach = np.array([[0.0, 0.0], per_m * hmax, shadow_per_m * hmax])
-    grow_lo = np.maximum(0.0, reach.max(axis=0)) + 8.0
-    grow_hi = np.maximum(0.0, -reach.min(axis=0)) + 8.0
-    keep = (-grow_lo[0], -grow_lo[1], w_img + grow_hi[0], h_img + grow_hi[1])
-    layout = generate_layout(rng_layout, spec.style, gsd, keep, keep, detail=not spec.clean)
+    reach_per_m = np.array([[0.0, 0.0], per_m, shadow_per_m])
+
+    def keep(height_m: float) -> Tuple[float, float, float, float]:
+        reach = reach_per_m * height_m
+        lo = np.maximum(0.0, reach.max(axis=0)) + 8.0
+        hi = np.maximum(0.0, -reach.min(axis=0)) + 8.0
+        return (-lo[0], -lo[1], w_img + hi[0], h_img + hi[1])
+
+    # heights are clipped to the style's maximum, so nothing taller can lean or cast into the image
+    layout = generate_layout(
+        rng_layout, spec.style, gsd, keep(max_height_m(spec.style)), keep, detail=not spec.clean
+    )
     if footprints is not None:
         layout.buildings = [
             _custom_building(k, poly, hgt, layout, rng_layout, spec.style)
@@ -341,35 +357,6 @@ class _Canvas:
                 cv2.fillPoly(self.ids, pts, int(bid), cv2.LINE_8, shift=_SHIFT)
 
 
-def _ring_area(r: np.ndarray) -> float:
-    x, y = r[:, 0], r[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
-
-
-def outward_normals(rings: List[np.ndarray]) -> List[Tuple[np.ndarray, np.ndarray]]:
-    """Per ring: outward unit normals ``[E, 2]`` (away from the solid; holes point into the hole) and edge lengths."""
-    out = []
-    for k, r in enumerate(rings):
-        sgn = np.sign(_ring_area(r)) * (1.0 if k == 0 else -1.0)
-        d = np.roll(r, -1, axis=0) - r
-        n = np.stack([d[:, 1], -d[:, 0]], axis=1) * sgn
-        ln = np.hypot(n[:, 0], n[:, 1])
-        out.append((n / np.maximum(ln, 1e-12)[:, None], ln))
-    return out
-
-
-def _sweep_fill(mask: np.ndarray, pts0: List[np.ndarray], dv: np.ndarray) -> None:
-    """Fill the area swept by fixed-point polygon ``pts0`` translated by ``dv`` (start, end and edge quads)."""
-    cv2.fillPoly(mask, pts0, 1.0, cv2.LINE_8, shift=_SHIFT)
-    if not dv.any():
-        return
-    cv2.fillPoly(mask, [p + dv for p in pts0], 1.0, cv2.LINE_8, shift=_SHIFT)
-    for p in pts0:
-        q = np.roll(p, -1, axis=0)
-        for quad in np.stack([p, q, q + dv, p + dv], axis=1):
-            cv2.fillConvexPoly(mask, quad, 1.0, cv2.LINE_8, _SHIFT)
-
-
 def _gray3(a: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(a, cv2.COLOR_GRAY2BGR)
 
@@ -415,12 +402,12 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
 
     # cast shadows on the ground (sky light only), from buildings and trees
     sel = _select(model, win)
-    fx_rings = {int(i): [cv_.fx(r) for r in model.layout.buildings[i].rings] for i in sel}
+    draws = [model.draw_list(int(i)) for i in sel]
+    off = np.array([cv_.c0 * _ONE, cv_.r0 * _ONE], dtype=np.int64)
     sh_vec = np.asarray(model.shadow_per_m)
     shadow = np.zeros((cv_.h, cv_.w), dtype=np.float32)
-    for i in sel:
-        b = model.layout.buildings[i]
-        _sweep_fill(shadow, fx_rings[int(i)], np.round(sh_vec * b.height_m * _ONE).astype(np.int32))
+    for bd in draws:
+        draw_shadow(shadow, bd, off)
     trees = _trees_in(model, win)
     for t in trees:
         c = np.asarray(t.xy) + sh_vec * t.height_m * 0.6
@@ -455,11 +442,8 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
             cv2.circle(cv_.ids, cc, rr, 0, -1, cv2.LINE_8, _SHIFT)
 
     # buildings, far from the sensor first
-    u = np.asarray(model.view.offset_unit)
-    for i in sel:
-        _draw_building(
-            cv_, model, model.layout.buildings[i], fx_rings[int(i)], model.offsets[i], u, sh_vec, gl
-        )
+    for i, bd in zip(sel, draws):
+        draw_building(cv_, bd, model.layout.buildings[i].id, off, CLASS_FACADE, CLASS_ROOF)
 
     # surface texture and grain (one multiplicative field), optics blur
     img = cv_.img
@@ -539,141 +523,3 @@ def _trees_in(model: SceneModel, win: Window):
         if c0 - reach < t.xy[0] < c0 + w + reach and r0 - reach < t.xy[1] < r0 + h + reach:
             out.append(t)
     return out
-
-
-def _draw_building(
-    cv_: _Canvas,
-    model: SceneModel,
-    b: LayoutBuilding,
-    pts: List[np.ndarray],
-    v: np.ndarray,
-    u: np.ndarray,
-    sh_vec: np.ndarray,
-    gl: np.ndarray,
-) -> None:
-    look = model.look
-    h = b.height_m
-    dv = np.round(v * _ONE).astype(np.int32)
-    mag = float(np.hypot(*v))
-    amb = np.asarray(look.ambient_rgb)
-    if mag * _ONE >= 1.0:
-        # sensor-facing walls (outward normal against the offset), far ones first
-        az = math.radians(model.sun_azimuth_deg)
-        cos_el = math.cos(math.radians(model.sun_elevation_deg))
-        lin = np.asarray(model.transform_linear)
-        walls = []
-        for ring, rpts, (n, ln) in zip(b.rings, pts, outward_normals(b.rings)):
-            vis = np.flatnonzero(n @ u < -1e-9)
-            if not len(vis):
-                continue
-            n_map = n[vis] @ lin.T
-            n_map /= np.hypot(n_map[:, 0], n_map[:, 1])[:, None] + 1e-12
-            cos_inc = np.maximum(0.0, (n_map[:, 0] * math.sin(az) + n_map[:, 1] * math.cos(az)) * cos_el)
-            e_idx = (vis + 1) % len(ring)
-            depth = 0.5 * (ring[vis] + ring[e_idx]) @ u
-            for j, kk in enumerate(vis):
-                walls.append(
-                    (
-                        float(depth[j]),
-                        ring[kk],
-                        ring[e_idx[j]],
-                        rpts[kk],
-                        rpts[e_idx[j]],
-                        float(cos_inc[j]),
-                        float(ln[kk]),
-                    )
-                )
-        walls.sort(key=lambda t: -t[0])
-        spacing = b.floor_m * mag / h
-        base = np.asarray(b.facade_rgb) * look.facade_gain
-        for _d, a, e, pa, pe, ci, ln in walls:
-            rgb = base * (amb + (1.0 - amb) * ci)
-            if b.glass:
-                rgb = rgb * (0.85 + 0.3 * ((b.id * 7 + int(ln)) % 5) / 4.0)
-            cv_.fill_fx([np.stack([pa, pe, pe + dv, pa + dv])], rgb, CLASS_FACADE, b.id, convex=True)
-            if not model.spec.clean and spacing >= 3.0:
-                _floor_lines(cv_, a, e, v, h, b.floor_m, rgb * look.window_contrast, ln, mag)
-    # roof
-    roof_pts = [p + dv for p in pts]
-    light_rgb = np.asarray(b.roof_rgb) * gl
-    if b.roof_type == "gable" and b.ridge_axis is not None:
-        _gable(cv_, model, b, b.rings[0] + v, b.ridge_axis + v)
-    else:
-        cv_.fill_fx(roof_pts, light_rgb, CLASS_ROOF, b.id)
-        if not model.spec.clean and h > 8.0 and (b.id % 3) != 0:
-            cv2.polylines(
-                cv_.img, roof_pts, True, tuple(float(c) for c in light_rgb * 0.78), 1, cv2.LINE_8, _SHIFT
-            )
-    # rooftop clutter: shadow on the roof (when it stays on the roof), sensor-facing sides, top
-    if b.clutter:
-        per_m = np.asarray(model.px_per_m_height)
-        ext = roof_pts[0].reshape(-1, 1, 2).astype(np.float32) / _ONE
-        shadow_rgb = np.asarray(b.roof_rgb) * amb
-        for box in b.clutter:
-            base_q = cv_.fx(box.quad + v)
-            tip = base_q + np.round(sh_vec * box.height_m * _ONE).astype(np.int32)
-            if all(
-                cv2.pointPolygonTest(ext, (float(p[0]) / _ONE, float(p[1]) / _ONE), False) >= 0 for p in tip
-            ):
-                cv2.fillConvexPoly(
-                    cv_.img,
-                    cv2.convexHull(np.vstack([base_q, tip])),
-                    tuple(float(c) for c in shadow_rgb),
-                    cv2.LINE_8,
-                    _SHIFT,
-                )
-            top = base_q + np.round(per_m * box.height_m * _ONE).astype(np.int32)
-            cv2.fillConvexPoly(
-                cv_.img,
-                cv2.convexHull(np.vstack([base_q, top])),
-                tuple(float(c) for c in light_rgb * 0.8),
-                cv2.LINE_8,
-                _SHIFT,
-            )
-            cv_.fill_fx([top], light_rgb * box.tone, None, convex=True)
-
-
-def _floor_lines(cv_: _Canvas, a, e, v, h, floor_m, rgb, edge_len, mag) -> None:
-    """Floor bands and window columns on a wall (a, e: footprint edge; v: the building's offset)."""
-    n_floors = int(h / floor_m)
-    color = tuple(float(c) for c in rgb)
-    ts = (np.arange(1, n_floors) * floor_m / h)[:80]
-    if len(ts):
-        p0 = cv_.fx(a[None, :] + ts[:, None] * v)
-        p1 = cv_.fx(e[None, :] + ts[:, None] * v)
-        cv2.polylines(cv_.img, list(np.stack([p0, p1], axis=1)), False, color, 1, cv2.LINE_8, _SHIFT)
-    spacing_px = floor_m * mag / h
-    n_cols = int(edge_len / max(spacing_px, 3.0))
-    if 2 <= n_cols <= 120:
-        s = np.arange(1, n_cols) / n_cols
-        q0 = cv_.fx(a[None, :] + s[:, None] * (e - a))
-        q1 = cv_.fx(a[None, :] + s[:, None] * (e - a) + v)
-        cv2.polylines(cv_.img, list(np.stack([q0, q1], axis=1)), False, color, 1, cv2.LINE_8, _SHIFT)
-
-
-def _gable(cv_: _Canvas, model: SceneModel, b: LayoutBuilding, roof: np.ndarray, ridge: np.ndarray) -> None:
-    """Two roof planes split along the ridge, each lit by its own tilted normal (30 degree pitch)."""
-    d = ridge[1] - ridge[0]
-    d = d / (np.hypot(*d) + 1e-12)
-    perp = np.array([-d[1], d[0]])
-    side = (roof - ridge[0]) @ perp
-    amb = np.asarray(model.look.ambient_rgb)
-    pitch = math.radians(30.0)
-    az = math.radians(model.sun_azimuth_deg)
-    el = math.radians(model.sun_elevation_deg)
-    sun = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
-    lin = np.asarray(model.transform_linear)
-    for sgn in (1.0, -1.0):
-        corners = roof[side * sgn > 0]
-        if len(corners) < 2:
-            continue
-        pts = np.vstack([corners, ridge])
-        cen = pts.mean(axis=0)
-        quad = pts[np.argsort(np.arctan2(pts[:, 1] - cen[1], pts[:, 0] - cen[0]))]
-        n_h = lin @ (perp * sgn)
-        n_h = n_h / (np.hypot(*n_h) + 1e-12)
-        normal = np.array([n_h[0] * math.sin(pitch), n_h[1] * math.sin(pitch), math.cos(pitch)])
-        rgb = np.asarray(b.roof_rgb) * (amb + (1.0 - amb) * max(0.0, float(normal @ sun)))
-        cv_.fill_fx([cv_.fx(quad)], rgb, CLASS_ROOF, b.id, convex=True)
-    rgb = np.asarray(b.roof_rgb) * (amb + (1.0 - amb) * model.sun_light()) * 0.85
-    cv2.polylines(cv_.img, [cv_.fx(ridge)], False, tuple(float(c) for c in rgb), 1, cv2.LINE_8, _SHIFT)

@@ -7,7 +7,6 @@ from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
 from affine import Affine
-from shapely.affinity import translate
 from shapely.geometry import Polygon
 
 from ..geometry import ViewGeometry
@@ -104,8 +103,8 @@ def collect_truth(model: SceneModel) -> List[BuildingTruth]:
         bb = (min(fb[0], rb[0]), min(fb[1], rb[1]), max(fb[2], rb[2]), max(fb[3], rb[3]))
         if bb[2] <= 0 or bb[0] >= w_img or bb[3] <= 0 or bb[1] >= h_img:
             continue
-        fp = Polygon(ext, [r for r in b.rings[1:]])
-        roof = translate(fp, xoff=float(v[0]), yoff=float(v[1]))
+        fp = Polygon(ext, b.rings[1:])
+        roof = Polygon(ext + v, [r + v for r in b.rings[1:]])  # the footprint translated by the offset
         truncated = bb[0] < 0 or bb[1] < 0 or bb[2] > w_img or bb[3] > h_img
         rgb = disp[i] if b.roof_type == "flat" else np.full(disp.shape[-1], np.nan)
         out.append(
