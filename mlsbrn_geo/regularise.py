@@ -9,7 +9,10 @@ Methods (the names GIS users know from "Regularize Building Footprint"):
 
 ``tolerance_m`` (map metres, the polygons must be in a metric CRS) drives the Douglas-Peucker pass that
 precedes the snapping. When a polygon cannot be regularised (the result is invalid, or it departs from
-the original by more than the allowed area change) the original is kept and ``reg_status`` says so.
+the original by more than the allowed area change) the original is kept and ``reg_status`` says so:
+``regularised``, ``simplified`` (any_angle), ``simplified_not_rectilinear`` (a right-angle fit would
+change a round or curved outline too much: the simplified outline is kept), ``failed_kept_original``,
+``original`` (method none).
 Polygons smaller than ``min_area_m2`` are flagged for removal (``keep`` is False).
 """
 
@@ -30,8 +33,13 @@ STATUS_SIMPLIFIED = "simplified"
 STATUS_ORIGINAL = "original"
 STATUS_FAILED = "failed_kept_original"
 
-#: A regularised polygon must overlap its original with at least this IoU, else the original is kept.
+STATUS_NOT_RECTILINEAR = "simplified_not_rectilinear"
+
+#: A simplified polygon must overlap its original with at least this IoU, else the original is kept.
 MIN_IOU = 0.75
+#: A snapped (right-angle) polygon must overlap the original with at least this IoU, else the
+#: simplified polygon is kept (round and curved buildings).
+MIN_FIT_IOU = 0.9
 
 
 @dataclass
@@ -170,31 +178,38 @@ def regularise(
         out = np.where(ok, simp, geoms)
         for i in range(n):
             status[i] = STATUS_SIMPLIFIED if ok[i] else STATUS_FAILED
-        if method in ("right_angles", "right_angles_diagonals"):
-            step = 90.0 if method == "right_angles" else 45.0
-            for i in range(n):
-                g = out[i]
-                if g is None or g.geom_type != "Polygon":
-                    status[i] = STATUS_FAILED
-                    out[i] = geoms[i]
-                    continue
-                r = _regularise_one(g, step, min_edge=1.5 * tolerance_m)
-                if r is None:
-                    status[i] = STATUS_FAILED
-                    out[i] = geoms[i]
-                    continue
-                out[i] = r
-                status[i] = STATUS_REGULARISED
-        # The result must stay close to the traced polygon: else keep the original.
-        inter = shapely.area(shapely.intersection(out, geoms))
-        union = shapely.area(shapely.union(out, geoms))
-        iou = inter / np.maximum(union, 1e-12)
-        bad = iou < MIN_IOU
+        # The simplified polygon must stay close to the traced one: else keep the original.
+        bad = _iou(out, geoms) < MIN_IOU
         for i in np.flatnonzero(bad):
             out[i] = geoms[i]
             status[i] = STATUS_FAILED
+        if method in ("right_angles", "right_angles_diagonals"):
+            step = 90.0 if method == "right_angles" else 45.0
+            snapped = np.empty(n, dtype=object)
+            for i in range(n):
+                g = out[i]
+                ok_g = g is not None and g.geom_type == "Polygon" and status[i] != STATUS_FAILED
+                snapped[i] = _regularise_one(g, step, min_edge=1.5 * tolerance_m) if ok_g else None
+            has = np.asarray([s_ is not None for s_ in snapped])
+            fit = np.zeros(n)
+            if has.any():
+                fit[has] = _iou(snapped[has], geoms[has])
+            # Shapes that are not rectilinear (round, curved) keep the simplified outline: their status
+            # says so; a failed snap keeps the simplified polygon too (or the original if that failed).
+            for i in range(n):
+                if has[i] and fit[i] >= MIN_FIT_IOU:
+                    out[i] = snapped[i]
+                    status[i] = STATUS_REGULARISED
+                elif status[i] == STATUS_SIMPLIFIED:
+                    status[i] = STATUS_NOT_RECTILINEAR
     keep = shapely.area(out) >= float(min_area_m2)
     return Regularised(np.asarray(out, dtype=object), status, keep)
+
+
+def _iou(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    inter = shapely.area(shapely.intersection(a, b))
+    union = shapely.area(shapely.union(a, b))
+    return inter / np.maximum(union, 1e-12)
 
 
 def _largest_polygon(g: object) -> Optional[Polygon]:

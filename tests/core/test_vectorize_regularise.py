@@ -130,6 +130,17 @@ def test_unregularisable_polygon_keeps_original_with_status():
     assert r.geometries[0].equals(sliver)
 
 
+def test_round_building_is_not_squared():
+    from shapely.geometry import Point
+
+    from mlsbrn_geo.regularise import STATUS_NOT_RECTILINEAR
+
+    disc = Point(0, 0).buffer(6.0, quad_segs=16)
+    r = regularise([disc, box(10, 10, 20, 18)], "right_angles", tolerance_m=0.2)
+    assert r.status == [STATUS_NOT_RECTILINEAR, STATUS_REGULARISED]
+    assert r.geometries[0].intersection(disc).area / r.geometries[0].union(disc).area > 0.97
+
+
 def test_bad_method():
     with pytest.raises(ValueError, match="choose one of"):
         regularise([box(0, 0, 1, 1)], "circle")
