@@ -113,6 +113,14 @@ def plugin(iface: FakeIface) -> Any:
     instance.unload()
 
 
+@pytest.fixture(scope="session")
+def scene(qgis_app: Any, tmp_path_factory: pytest.TempPathFactory) -> Any:
+    """A generated 256 px off-nadir tile on disk (GeoTIFF, truth GeoPackage) and its oracle ONNX model."""
+    from oracle import make_scene
+
+    return make_scene(tmp_path_factory.mktemp("scene"))
+
+
 def wait_for(condition: Any, timeout_s: float = 120.0) -> bool:
     """Process Qt events until ``condition()`` is true or ``timeout_s`` passed; return the last value."""
     import time
@@ -127,3 +135,41 @@ def wait_for(condition: Any, timeout_s: float = 120.0) -> bool:
         time.sleep(0.02)
     QgsApplication.processEvents()
     return bool(condition())
+
+
+_GPKG_PROBLEM: list = []
+
+
+def core_gpkg_problem() -> Optional[str]:
+    """Why the core cannot write its GeoPackage in this Python (None when it can). Probed once.
+
+    Debian's geopandas 0.12 writes through fiona 1.9, where the core's ``mode="a"`` for a second layer
+    fails ("NULL pointer error"); reported to the core's owner. Tests that need a written GeoPackage
+    xfail with this reason until the core handles it, and run normally once it does.
+    """
+    if not _GPKG_PROBLEM:
+        import tempfile
+
+        import geopandas as gpd
+        from shapely.geometry import box
+
+        from mlsbrn_geo.export.gpkg import write_gpkg
+
+        gdf = gpd.GeoDataFrame({"id": [1], "height_m": [5.0]}, geometry=[box(0, 0, 10, 10)], crs="EPSG:32650")
+        with tempfile.TemporaryDirectory() as folder:
+            try:
+                write_gpkg(gdf, gdf, os.path.join(folder, "probe.gpkg"), run={"probe": True})
+                _GPKG_PROBLEM.append(None)
+            except Exception as exc:
+                _GPKG_PROBLEM.append(f"{type(exc).__name__}: {exc}")
+    return _GPKG_PROBLEM[0]
+
+
+@pytest.fixture
+def core_writes_gpkg() -> None:
+    """xfail (with the reason) when the core's GeoPackage writer is broken in QGIS's Python; see above."""
+    problem = core_gpkg_problem()
+    if problem:
+        pytest.xfail(
+            f"core bug, mlsbrn_geo.export.gpkg.write_gpkg fails under geopandas/fiona here: {problem}"
+        )
