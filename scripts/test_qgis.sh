@@ -21,7 +21,7 @@ PIP_PACKAGES=("numpy<2" "shapely>=2.0,<2.1" "onnxruntime" "onnx<1.18" "tqdm" "py
 export QT_QPA_PLATFORM=offscreen
 
 have_qgis() {
-    [ -x "$SYS_PY" ] && "$SYS_PY" -c "import qgis.core, venv" >/dev/null 2>&1
+    [ -x "$SYS_PY" ] && "$SYS_PY" -c "import qgis.core, ensurepip" >/dev/null 2>&1
 }
 
 if ! have_qgis; then

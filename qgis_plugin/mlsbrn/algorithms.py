@@ -8,6 +8,7 @@ from :mod:`.deps` naming what is missing and the command that installs it.
 from __future__ import annotations
 
 import os
+import uuid
 from typing import Any, Dict, List, Optional, Tuple
 
 from qgis.core import (
@@ -23,12 +24,15 @@ from qgis.core import (
     QgsProcessingParameterRasterLayer,
     QgsProcessingParameterVectorDestination,
     QgsProcessingParameterVectorLayer,
+    QgsProcessingUtils,
+    QgsProviderRegistry,
     QgsRasterLayer,
+    QgsVectorFileWriter,
     QgsVectorLayer,
 )
 
 from . import deps
-from .compat import NUMBER_DOUBLE, VECTOR_ANY, VECTOR_POLYGON
+from .compat import NUMBER_DOUBLE, VECTOR_ANY, VECTOR_POLYGON, WRITER_NO_ERROR
 
 #: (label shown in QGIS, value passed to ``mlsbrn_geo.api.reconstruct``); the first is the default.
 REGULARISE_OPTIONS: List[Tuple[str, str]] = [
@@ -65,15 +69,31 @@ def _gdal_file(layer: Optional[QgsRasterLayer], what: str) -> str:
     return source
 
 
-def _vector_file(layer: QgsVectorLayer, what: str) -> str:
-    """The file behind an OGR vector layer (GeoPackage, Shapefile, GeoJSON...), or a clear error."""
-    source = layer.source().split("|")[0]
-    if layer.providerType() != "ogr" or not os.path.isfile(source):
-        raise QgsProcessingException(
-            f"{what} '{layer.name()}' is not a vector file on disk (provider {layer.providerType()}); "
-            "save it as a GeoPackage first (Export > Save Features As...)"
-        )
-    return source
+def _vector_file(layer: Optional[QgsVectorLayer], what: str, context: QgsProcessingContext) -> str:
+    """A vector file the core can read for ``layer``: the layer's own file when it is a plain file (or
+    its ``buildings`` layer), else a copy of the layer's features in a temporary GeoPackage."""
+    if layer is None:
+        raise QgsProcessingException(f"{what}: no vector layer given")
+    parts = QgsProviderRegistry.instance().decodeUri(layer.providerType(), layer.source())
+    path = parts.get("path") or ""
+    sublayer = parts.get("layerName") or ""
+    plain = (
+        layer.providerType() == "ogr"
+        and os.path.isfile(path)
+        and sublayer in ("", "buildings")
+        and not parts.get("subset")
+        and not layer.subsetString()
+    )
+    if plain:
+        return path
+    copy = os.path.join(QgsProcessingUtils.tempFolder(), f"{what.split()[0].lower()}_{uuid.uuid4().hex}.gpkg")
+    options = QgsVectorFileWriter.SaveVectorOptions()
+    options.driverName = "GPKG"
+    options.layerName = "buildings"
+    error = QgsVectorFileWriter.writeAsVectorFormatV3(layer, copy, context.transformContext(), options)
+    if error[0] != WRITER_NO_ERROR:
+        raise QgsProcessingException(f"{what} '{layer.name()}' could not be copied to {copy}: {error[1]}")
+    return copy
 
 
 class _MlsbrnAlgorithm(QgsProcessingAlgorithm):
@@ -388,10 +408,10 @@ class EvaluateAlgorithm(_MlsbrnAlgorithm):
     ) -> bool:
         self._require_dependencies()
         self._pred = _vector_file(
-            self.parameterAsVectorLayer(parameters, self.PREDICTION, context), "Predicted layer"
+            self.parameterAsVectorLayer(parameters, self.PREDICTION, context), "Predicted layer", context
         )
         self._truth = _vector_file(
-            self.parameterAsVectorLayer(parameters, self.REFERENCE, context), "Reference layer"
+            self.parameterAsVectorLayer(parameters, self.REFERENCE, context), "Reference layer", context
         )
         self._iou = self.parameterAsDouble(parameters, self.IOU_THRESHOLD, context)
         self._report = self.parameterAsFileOutput(parameters, self.REPORT, context) or None

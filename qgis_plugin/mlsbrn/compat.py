@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Any
 
-from qgis.core import Qgis, QgsProcessing, QgsProcessingParameterNumber
+from qgis.core import Qgis, QgsProcessing, QgsProcessingParameterNumber, QgsVectorFileWriter
 
 
 def _enum(new_path: str, old: Any, old_name: str) -> Any:
@@ -21,3 +21,6 @@ def _enum(new_path: str, old: Any, old_name: str) -> Any:
 NUMBER_DOUBLE = _enum("ProcessingNumberParameterType.Double", QgsProcessingParameterNumber, "Double")
 VECTOR_POLYGON = _enum("ProcessingSourceType.VectorPolygon", QgsProcessing, "TypeVectorPolygon")
 VECTOR_ANY = _enum("ProcessingSourceType.VectorAnyGeometry", QgsProcessing, "TypeVectorAnyGeometry")
+WRITER_NO_ERROR = getattr(QgsVectorFileWriter, "NoError", None)
+if WRITER_NO_ERROR is None:  # QGIS 4: scoped enum
+    WRITER_NO_ERROR = QgsVectorFileWriter.WriterError.NoError

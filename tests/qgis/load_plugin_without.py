@@ -40,6 +40,7 @@ Processing.initialize()
 import processing  # noqa: E402
 import qgis.utils  # noqa: E402
 from conftest import FakeIface  # noqa: E402
+from qgis.PyQt.QtWidgets import QDialogButtonBox  # noqa: E402
 
 logged = []
 QgsApplication.messageLog().messageReceived.connect(lambda text, tag, level: logged.append([tag, text]))
@@ -47,6 +48,12 @@ qgis.utils.iface = FakeIface()
 loaded = qgis.utils.loadPlugin("mlsbrn")
 started = qgis.utils.startPlugin("mlsbrn")
 QgsApplication.processEvents()
+plugin = qgis.utils.plugins["mlsbrn"]
+plugin.show_dialog()  # what the toolbar button does
+dialog = {
+    "problem": plugin.dialog.problem_label.text() if not plugin.dialog.problem_label.isHidden() else "",
+    "run_enabled": plugin.dialog.buttons.button(QDialogButtonBox.StandardButton.Ok).isEnabled(),
+}
 alg = QgsApplication.processingRegistry().algorithmById("mlsbrn:reconstruct")
 can_execute = list(alg.canExecute()) if alg is not None else None
 run_error = None
@@ -79,6 +86,7 @@ print(
             "message_bar": [text for _, text, _ in qgis.utils.iface.bar.messages],
             "log": [text for tag, text in logged if tag == "MLS-BRN"],
             "can_execute": can_execute,
+            "dialog": dialog,
             "run_error": run_error,
         }
     )

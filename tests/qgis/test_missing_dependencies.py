@@ -41,6 +41,7 @@ def test_plugin_loads_without_the_core_and_names_it_with_the_install_command():
     ok, why = report["can_execute"]
     assert ok is False and "mlsbrn_geo (not installed)" in why and "mlsbrn-geo" in why
     assert "mlsbrn_geo (not installed)" in report["run_error"]
+    assert report["dialog"] == {"problem": bar, "run_enabled": False}
 
 
 def test_plugin_names_each_missing_package():

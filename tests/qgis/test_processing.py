@@ -207,3 +207,23 @@ def test_evaluate_against_reference_footprints(plugin, scene, tmp_path):
     assert results["HEIGHT_MAE_M"] is None or results["HEIGHT_MAE_M"] < 1.0
     saved = json.loads(report.read_text())
     assert saved["strict"]["f1"] == pytest.approx(results["F1"])
+
+
+@pytest.mark.usefixtures("core_writes_gpkg")
+def test_evaluate_accepts_layers_that_are_not_plain_files(plugin, scene, tmp_path):
+    from qgis.core import QgsFeatureRequest, QgsProject, QgsVectorLayer
+
+    out = tmp_path / "pred.gpkg"
+    _run("mlsbrn:reconstruct", {"INPUT": str(scene.image), "MODEL": str(scene.model), "OUTPUT": str(out)})
+    truth = QgsVectorLayer(str(scene.truth), "truth", "ogr")
+    memory = truth.materialize(QgsFeatureRequest())  # a memory layer: no file behind it
+    half = QgsVectorLayer(f"{out}|layername=buildings", "pred", "ogr")
+    keep = sorted(f["id"] for f in half.getFeatures())[: scene.n_buildings // 2]
+    half.setSubsetString(f"id IN ({', '.join(str(i) for i in keep)})")  # a filtered layer
+    QgsProject.instance().addMapLayers([memory, half])
+    try:
+        results = _run("mlsbrn:evaluate", {"PREDICTION": half.id(), "REFERENCE": memory.id()})
+    finally:
+        QgsProject.instance().removeMapLayers([memory.id(), half.id()])
+    assert results["PRECISION"] > 0.8  # what is there is right ...
+    assert results["RECALL"] == pytest.approx(len(keep) / scene.n_buildings, abs=0.1)  # ... half is missing
