@@ -1,7 +1,7 @@
 """Per-building draw lists: view- and sun-dependent geometry and colours, prepared once per scene.
 
 Coordinates are kept in *global OpenCV fixed point* (``round(16 * x - 8)``, i.e. pixel centres at
-integers, 4 fractional bits) as int64; a window only subtracts its integer origin. This keeps the
+integers, 4 fractional bits) as int32; a window only subtracts its integer origin. This keeps the
 per-window work to a few array subtractions and OpenCV fill calls per building.
 """
 
@@ -20,8 +20,8 @@ HALF = ONE // 2
 
 
 def to_fixed(pts: np.ndarray) -> np.ndarray:
-    """Scene px -> global fixed point int64 (pixel centres at multiples of 16)."""
-    return np.round(np.asarray(pts, dtype=np.float64) * ONE - HALF).astype(np.int64)
+    """Scene px -> global fixed point int32 (pixel centres at multiples of 16; fits scenes up to 2^26 px)."""
+    return np.rint(np.asarray(pts, dtype=np.float64) * ONE - HALF).astype(np.int32)
 
 
 @dataclass
@@ -46,10 +46,18 @@ class BuildingDraw:
     clutter_shadow_rgb: np.ndarray
 
 
+_NEXT: dict = {}
+
+
 def _next_index(lengths: List[int]) -> np.ndarray:
-    idx = np.arange(sum(lengths)) + 1
-    end = np.cumsum(lengths)
-    idx[end - 1] = end - np.asarray(lengths)
+    key = tuple(lengths)
+    idx = _NEXT.get(key)
+    if idx is None:
+        idx = np.arange(sum(lengths)) + 1
+        end = np.cumsum(lengths)
+        idx[end - 1] = end - np.asarray(lengths)
+        if len(_NEXT) < 256:
+            _NEXT[key] = idx
     return idx
 
 
@@ -59,124 +67,127 @@ def _is_convex(r: np.ndarray) -> bool:
     return bool((cross >= -1e-9).all() or (cross <= 1e-9).all())
 
 
+class DrawContext:
+    """View and light quantities shared by all buildings of a scene (plain floats for speed)."""
+
+    def __init__(self, model) -> None:
+        look = model.look
+        self.amb = np.asarray(look.ambient_rgb, dtype=np.float64)
+        el = math.radians(model.sun_elevation_deg)
+        az = math.radians(model.sun_azimuth_deg)
+        self.cos_el = math.cos(el)
+        self.sun_h = np.array([math.sin(az), math.cos(az)])
+        self.sun3 = np.array([math.sin(az) * math.cos(el), math.cos(az) * math.cos(el), math.sin(el)])
+        self.lin = model.transform_linear
+        self.u = np.asarray(model.view.offset_unit, dtype=np.float64)
+        self.shadow_per_m = np.asarray(model.shadow_per_m, dtype=np.float64)
+        self.per_m = np.asarray(model.px_per_m_height, dtype=np.float64)
+        self.flat_light = self.amb + (1.0 - self.amb) * math.sin(el)
+        self.detail = not model.spec.clean
+        self.facade_gain = look.facade_gain
+        self.window_contrast = look.window_contrast
+        pitch = math.radians(30.0)
+        self.sin_pitch, self.cos_pitch = math.sin(pitch), math.cos(pitch)
+
+
+def _fixed_vec(v: np.ndarray) -> np.ndarray:
+    return np.array([int(round(float(v[0]) * ONE)), int(round(float(v[1]) * ONE))], dtype=np.int32)
+
+
 def prepare_building(model, b, v: np.ndarray) -> BuildingDraw:
     """The draw list of layout building ``b`` with offset ``v`` (px) in ``model``'s view and light."""
-    look = model.look
-    amb = np.asarray(look.ambient_rgb)
-    sun_el = math.radians(model.sun_elevation_deg)
-    sun_az = math.radians(model.sun_azimuth_deg)
-    sun_h = np.array([math.sin(sun_az), math.cos(sun_az)])  # (east, north)
-    lin = model.transform_linear
-    u = np.asarray(model.view.offset_unit)
-    sh_vec = np.asarray(model.shadow_per_m) * b.height_m
-    detail = not model.spec.clean
-
+    ctx: DrawContext = model.draw_context
+    amb = ctx.amb
     lengths = [len(r) for r in b.rings]
-    verts = np.concatenate(b.rings)
+    verts = b.rings[0] if len(lengths) == 1 else np.concatenate(b.rings)
     nxt = _next_index(lengths)
-    fixed = to_fixed(verts)
-    starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-    rings_fx = [fixed[s : s + n] for s, n in zip(starts, lengths)]
-    dv = np.round(v * ONE).astype(np.int64)
-    ds = np.round(sh_vec * ONE).astype(np.int64)
+    fixed = np.rint(verts * ONE - HALF).astype(np.int32)
+    if len(lengths) == 1:
+        rings_fx = [fixed]
+    else:
+        cuts = np.cumsum(lengths)[:-1]
+        rings_fx = np.split(fixed, cuts)
+    dv = _fixed_vec(v)
+    ds = _fixed_vec(ctx.shadow_per_m * b.height_m)
+    fixed_n = fixed[nxt]
 
     # shadow: the footprint swept along the shadow vector
     hull = None
     ends: List[np.ndarray] = []
-    quads = np.zeros((0, 4, 2), dtype=np.int64)
-    convex = b.shape in ("rect", "round") or (
-        b.shape == "custom" and len(b.rings) == 1 and _is_convex(b.rings[0])
-    )
+    quads = np.zeros((0, 4, 2), dtype=np.int32)
+    convex = b.shape in ("rect", "round") or (b.shape == "custom" and len(lengths) == 1 and _is_convex(verts))
     if convex:
-        hull = cv2.convexHull(np.vstack([fixed, fixed + ds]).astype(np.int32)).reshape(-1, 2).astype(np.int64)
+        hull = cv2.convexHull(np.concatenate([fixed, fixed + ds])).reshape(-1, 2)
     else:
         ends = [r + ds for r in rings_fx]
-        quads = np.stack([fixed, fixed[nxt], fixed[nxt] + ds, fixed + ds], axis=1)
+        quads = np.stack([fixed, fixed_n, fixed_n + ds, fixed + ds], axis=1)
 
     # walls facing the sensor (outward normal against the offset), far ones first
-    d = verts[nxt] - verts
-    cross = verts[:, 0] * verts[nxt, 1] - verts[nxt, 0] * verts[:, 1]
-    area = np.add.reduceat(cross, starts)
-    sgn = np.repeat(np.sign(area) * np.where(np.arange(len(lengths)) == 0, 1.0, -1.0), lengths)
-    n = np.stack([d[:, 1], -d[:, 0]], axis=1) * sgn[:, None]
+    vn = verts[nxt]
+    d = vn - verts
+    cross = verts[:, 0] * vn[:, 1] - vn[:, 0] * verts[:, 1]
+    if len(lengths) == 1:
+        sgn = 1.0 if cross.sum() > 0 else -1.0
+    else:
+        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+        area = np.add.reduceat(cross, starts)
+        sgn = np.repeat(np.sign(area) * np.where(np.arange(len(lengths)) == 0, 1.0, -1.0), lengths)[:, None]
+    n = np.empty_like(d)
+    n[:, 0] = d[:, 1]
+    n[:, 1] = -d[:, 0]
+    n *= sgn
     ln = np.hypot(n[:, 0], n[:, 1])
-    n = n / np.maximum(ln, 1e-12)[:, None]
-    mag = float(np.hypot(*v))
-    walls = np.zeros((0, 4, 2), dtype=np.int64)
+    mag = math.hypot(float(v[0]), float(v[1]))
+    walls = np.zeros((0, 4, 2), dtype=np.int32)
     wall_rgb = np.zeros((0, 3))
     lines: List[Tuple[np.ndarray, Tuple[float, float, float]]] = []
     if mag * ONE >= 1.0:
-        vis = np.flatnonzero(n @ u < -1e-9)
-        depth = 0.5 * (verts[vis] + verts[nxt[vis]]) @ u
-        vis = vis[np.argsort(-depth, kind="stable")]
-        walls = np.stack([fixed[vis], fixed[nxt[vis]], fixed[nxt[vis]] + dv, fixed[vis] + dv], axis=1)
-        n_map = n[vis] @ lin.T
-        n_map /= np.hypot(n_map[:, 0], n_map[:, 1])[:, None] + 1e-12
-        cos_inc = np.maximum(0.0, (n_map @ sun_h) * math.cos(sun_el))
-        wall_rgb = (
-            np.asarray(b.facade_rgb)[None, :] * look.facade_gain * (amb + (1.0 - amb) * cos_inc[:, None])
-        )
-        if b.glass:
-            wall_rgb = wall_rgb * (0.85 + 0.3 * ((b.id * 7 + np.arange(len(vis))) % 5) / 4.0)[:, None]
-        spacing = b.floor_m * mag / b.height_m
-        if detail and spacing >= 3.0:
-            ts = (np.arange(1, int(b.height_m / b.floor_m)) * b.floor_m / b.height_m)[:80]
-            for k, e in enumerate(vis):
-                a0, e0 = verts[e], verts[nxt[e]]
-                segs = []
-                if len(ts):
-                    segs.append(np.stack([a0 + ts[:, None] * v, e0 + ts[:, None] * v], axis=1))
-                n_cols = int(ln[e] / max(spacing, 3.0))
-                if 2 <= n_cols <= 120:
-                    s = (np.arange(1, n_cols) / n_cols)[:, None]
-                    p0 = a0 + s * (e0 - a0)
-                    segs.append(np.stack([p0, p0 + v], axis=1))
-                if segs:
-                    rgb = wall_rgb[k] * look.window_contrast
-                    lines.append(
-                        (to_fixed(np.concatenate(segs)), (float(rgb[0]), float(rgb[1]), float(rgb[2])))
-                    )
+        vis = np.flatnonzero(n @ ctx.u < -1e-9 * ln)
+        if len(vis):
+            depth = (verts[vis] + vn[vis]) @ ctx.u
+            vis = vis[np.argsort(-depth, kind="stable")]
+            fa, fe = fixed[vis], fixed_n[vis]
+            walls = np.stack([fa, fe, fe + dv, fa + dv], axis=1)
+            n_map = (n[vis] / ln[vis, None]) @ ctx.lin.T
+            n_map /= np.hypot(n_map[:, 0], n_map[:, 1])[:, None] + 1e-12
+            cos_inc = np.maximum(0.0, (n_map @ ctx.sun_h) * ctx.cos_el)
+            wall_rgb = np.asarray(b.facade_rgb) * ctx.facade_gain * (amb + (1.0 - amb) * cos_inc[:, None])
+            if b.glass:
+                wall_rgb = wall_rgb * (0.85 + 0.3 * ((b.id * 7 + np.arange(len(vis))) % 5) / 4.0)[:, None]
+            spacing = b.floor_m * mag / b.height_m
+            if ctx.detail and spacing >= 3.0:
+                lines = _wall_lines(b, verts, vn, vis, ln, v, spacing, wall_rgb * ctx.window_contrast)
 
     # roof
-    roof_rgb = model.horizontal_rgb(b.roof_rgb)
+    roof_rgb = np.asarray(b.roof_rgb) * ctx.flat_light
     roof_rings = [r + dv for r in rings_fx]
     gable: List[Tuple[np.ndarray, np.ndarray]] = []
     ridge = None
-    if b.roof_type == "gable" and b.ridge_axis is not None:
-        rd = b.ridge_axis[1] - b.ridge_axis[0]
-        rd = rd / (np.hypot(*rd) + 1e-12)
-        perp = np.array([-rd[1], rd[0]])
-        side = (b.rings[0] - b.ridge_axis[0]) @ perp
-        pitch = math.radians(30.0)
-        sun = np.array([sun_h[0] * math.cos(sun_el), sun_h[1] * math.cos(sun_el), math.sin(sun_el)])
-        for sg in (1.0, -1.0):
-            corners = b.rings[0][side * sg > 0]
-            if len(corners) < 2:
-                continue
-            pts = np.vstack([corners, b.ridge_axis])
-            cen = pts.mean(axis=0)
-            quad = pts[np.argsort(np.arctan2(pts[:, 1] - cen[1], pts[:, 0] - cen[0]))]
-            n_h = lin @ (perp * sg)
-            n_h = n_h / (np.hypot(*n_h) + 1e-12)
-            normal = np.array([n_h[0] * math.sin(pitch), n_h[1] * math.sin(pitch), math.cos(pitch)])
-            rgb = np.asarray(b.roof_rgb) * (amb + (1.0 - amb) * max(0.0, float(normal @ sun)))
-            gable.append((to_fixed(quad + v), rgb))
-        ridge = to_fixed(b.ridge_axis + v)
+    if b.roof_type == "gable" and b.gable_planes:
+        for quad, nd in b.gable_planes:
+            n_h = ctx.lin @ nd
+            n_h = n_h / (math.hypot(float(n_h[0]), float(n_h[1])) + 1e-12)
+            cos_i = (n_h[0] * ctx.sun3[0] + n_h[1] * ctx.sun3[1]) * ctx.sin_pitch + ctx.cos_pitch * ctx.sun3[
+                2
+            ]
+            rgb = np.asarray(b.roof_rgb) * (amb + (1.0 - amb) * max(0.0, float(cos_i)))
+            gable.append((np.rint((quad + v) * ONE - HALF).astype(np.int32), rgb))
+        if b.ridge_axis is not None:
+            ridge = np.rint((b.ridge_axis + v) * ONE - HALF).astype(np.int32)
 
     clutter = []
     if b.clutter:
-        per_m = np.asarray(model.px_per_m_height)
         ext = (roof_rings[0].astype(np.float32) / ONE).reshape(-1, 1, 2)
         for box in b.clutter:
-            base = to_fixed(box.quad + v)
-            tip = base + np.round(np.asarray(model.shadow_per_m) * box.height_m * ONE).astype(np.int64)
+            base = np.rint((box.quad + v) * ONE - HALF).astype(np.int32)
+            tip = base + _fixed_vec(ctx.shadow_per_m * box.height_m)
             sh = None
             if all(
                 cv2.pointPolygonTest(ext, (float(p[0]) / ONE, float(p[1]) / ONE), False) >= 0 for p in tip
             ):
-                sh = cv2.convexHull(np.vstack([base, tip]).astype(np.int32)).reshape(-1, 2).astype(np.int64)
-            top = base + np.round(per_m * box.height_m * ONE).astype(np.int64)
-            sides = cv2.convexHull(np.vstack([base, top]).astype(np.int32)).reshape(-1, 2).astype(np.int64)
+                sh = cv2.convexHull(np.concatenate([base, tip])).reshape(-1, 2)
+            top = base + _fixed_vec(ctx.per_m * box.height_m)
+            sides = cv2.convexHull(np.concatenate([base, top])).reshape(-1, 2)
             clutter.append((sh, sides, top, roof_rgb * box.tone))
     return BuildingDraw(
         rings=rings_fx,
@@ -190,10 +201,37 @@ def prepare_building(model, b, v: np.ndarray) -> BuildingDraw:
         roof_rgb=roof_rgb,
         gable=gable,
         ridge=ridge,
-        outline=detail and b.height_m > 8.0 and (b.id % 3) != 0 and not gable,
+        outline=ctx.detail and b.height_m > 8.0 and (b.id % 3) != 0 and not gable,
         clutter=clutter,
         clutter_shadow_rgb=np.asarray(b.roof_rgb) * amb,
     )
+
+
+def _wall_lines(
+    b, verts, vn, vis, ln, v, spacing, rgbs
+) -> List[Tuple[np.ndarray, Tuple[float, float, float]]]:
+    """Floor bands and window columns of the visible walls, as fixed-point segments per wall."""
+    ts = (np.arange(1, int(b.height_m / b.floor_m)) * b.floor_m / b.height_m)[:80]
+    out = []
+    for k, e in enumerate(vis):
+        a0, e0 = verts[e], vn[e]
+        segs = []
+        if len(ts):
+            segs.append(np.stack([a0 + ts[:, None] * v, e0 + ts[:, None] * v], axis=1))
+        n_cols = int(ln[e] / max(spacing, 3.0))
+        if 2 <= n_cols <= 120:
+            s = (np.arange(1, n_cols) / n_cols)[:, None]
+            p0 = a0 + s * (e0 - a0)
+            segs.append(np.stack([p0, p0 + v], axis=1))
+        if segs:
+            rgb = rgbs[k]
+            out.append(
+                (
+                    np.rint(np.concatenate(segs) * ONE - HALF).astype(np.int32),
+                    (float(rgb[0]), float(rgb[1]), float(rgb[2])),
+                )
+            )
+    return out
 
 
 def _c(rgb) -> Tuple[float, float, float]:
@@ -203,13 +241,11 @@ def _c(rgb) -> Tuple[float, float, float]:
 def draw_shadow(mask: np.ndarray, bd: BuildingDraw, off: np.ndarray) -> None:
     """Fill the building's cast shadow into ``mask`` (1.0); ``off`` is the window origin in fixed point."""
     if bd.shadow_hull is not None:
-        cv2.fillConvexPoly(mask, (bd.shadow_hull - off).astype(np.int32), 1.0, cv2.LINE_8, SHIFT)
+        cv2.fillConvexPoly(mask, bd.shadow_hull - off, 1.0, cv2.LINE_8, SHIFT)
         return
-    cv2.fillPoly(mask, [(r - off).astype(np.int32) for r in bd.rings], 1.0, cv2.LINE_8, shift=SHIFT)
-    cv2.fillPoly(
-        mask, [(r - off).astype(np.int32) for r in bd.shadow_rings_end], 1.0, cv2.LINE_8, shift=SHIFT
-    )
-    for q in (bd.shadow_quads - off).astype(np.int32):
+    cv2.fillPoly(mask, [r - off for r in bd.rings], 1.0, cv2.LINE_8, shift=SHIFT)
+    cv2.fillPoly(mask, [r - off for r in bd.shadow_rings_end], 1.0, cv2.LINE_8, shift=SHIFT)
+    for q in bd.shadow_quads - off:
         cv2.fillConvexPoly(mask, q, 1.0, cv2.LINE_8, SHIFT)
 
 
@@ -218,26 +254,24 @@ def draw_building(
 ) -> None:
     """Draw walls (far to near), the roof and rooftop clutter of one building."""
     img, cls, ids = canvas.img, canvas.cls, canvas.ids
-    for q, rgb in zip((bd.walls - off).astype(np.int32), bd.wall_rgb):
+    for q, rgb in zip(bd.walls - off, bd.wall_rgb):
         cv2.fillConvexPoly(img, q, _c(rgb), cv2.LINE_8, SHIFT)
         if cls is not None:
             cv2.fillConvexPoly(cls, q, class_facade, cv2.LINE_8, SHIFT)
             cv2.fillConvexPoly(ids, q, int(bid), cv2.LINE_8, SHIFT)
     for segs, rgb in bd.lines:
-        cv2.polylines(img, list((segs - off).astype(np.int32)), False, rgb, 1, cv2.LINE_8, SHIFT)
+        cv2.polylines(img, list(segs - off), False, rgb, 1, cv2.LINE_8, SHIFT)
     if bd.gable:
         for quad, rgb in bd.gable:
-            q = (quad - off).astype(np.int32)
+            q = quad - off
             cv2.fillConvexPoly(img, q, _c(rgb), cv2.LINE_8, SHIFT)
             if cls is not None:
                 cv2.fillConvexPoly(cls, q, class_roof, cv2.LINE_8, SHIFT)
                 cv2.fillConvexPoly(ids, q, int(bid), cv2.LINE_8, SHIFT)
         if bd.ridge is not None:
-            cv2.polylines(
-                img, [(bd.ridge - off).astype(np.int32)], False, _c(bd.roof_rgb * 0.85), 1, cv2.LINE_8, SHIFT
-            )
+            cv2.polylines(img, [bd.ridge - off], False, _c(bd.roof_rgb * 0.85), 1, cv2.LINE_8, SHIFT)
     else:
-        rr = [(r - off).astype(np.int32) for r in bd.roof_rings]
+        rr = [r - off for r in bd.roof_rings]
         cv2.fillPoly(img, rr, _c(bd.roof_rgb), cv2.LINE_8, shift=SHIFT)
         if cls is not None:
             cv2.fillPoly(cls, rr, class_roof, cv2.LINE_8, shift=SHIFT)
@@ -249,6 +283,6 @@ def draw_building(
         side_rgb = _c(bd.roof_rgb * 0.8)
         for sh, sides, top, top_rgb in bd.clutter:
             if sh is not None:
-                cv2.fillConvexPoly(img, (sh - off).astype(np.int32), shadow_rgb, cv2.LINE_8, SHIFT)
-            cv2.fillConvexPoly(img, (sides - off).astype(np.int32), side_rgb, cv2.LINE_8, SHIFT)
-            cv2.fillConvexPoly(img, (top - off).astype(np.int32), _c(top_rgb), cv2.LINE_8, SHIFT)
+                cv2.fillConvexPoly(img, sh - off, shadow_rgb, cv2.LINE_8, SHIFT)
+            cv2.fillConvexPoly(img, sides - off, side_rgb, cv2.LINE_8, SHIFT)
+            cv2.fillConvexPoly(img, top - off, _c(top_rgb), cv2.LINE_8, SHIFT)

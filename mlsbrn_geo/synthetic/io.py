@@ -420,6 +420,8 @@ def render_large(
             for k, (r, c, bh, bw) in enumerate(blocks):
                 check(cancel)
                 img, _, _ = render_window(model, (r, c, bh, bw))
+                if c + bw >= w:  # end of a block row: later rows start lower, drop what cannot reach them
+                    model.release_draws(r + bh - 16)
                 dst.write(np.moveaxis(img, -1, 0), window=Window(c, r, bw, bh))
                 if small is not None:
                     y0, x0 = int(r * scale), int(c * scale)

@@ -42,6 +42,7 @@ class LayoutBuilding:
     roof_rgb: Tuple[float, float, float]
     facade_rgb: Tuple[float, float, float]
     clutter: List[Box3D] = field(default_factory=list)
+    gable_planes: Optional[List[Tuple[np.ndarray, np.ndarray]]] = None  # (quad [4, 2], outward dir [2]) x 2
     floor_m: float = 3.3
     glass: bool = False
 
@@ -476,13 +477,24 @@ def _lot_building(
         height = min(height, max(p.height_m[0], 0.6 * p.height_m[1]))
     roof_type = "gable" if kind == "rect" and rng.random() < p.gable else "flat"
     ridge = None
+    planes = None
     if roof_type == "gable":
-        # ridge along the long side of the rectangle, through its centre (local frame)
+        # ridge along the long side of the rectangle, through its centre (local frame); two planes
+        a, c = w / 2, d / 2
         if w >= d:
-            rl = np.array([(-w / 2, 0.0), (w / 2, 0.0)])
+            rl = np.array([(-a, 0.0), (a, 0.0)])
+            halves = [
+                (np.array([(-a, -c), (a, -c), (a, 0.0), (-a, 0.0)]), (0.0, -1.0)),
+                (np.array([(-a, 0.0), (a, 0.0), (a, c), (-a, c)]), (0.0, 1.0)),
+            ]
         else:
-            rl = np.array([(0.0, -d / 2), (0.0, d / 2)])
+            rl = np.array([(0.0, -c), (0.0, c)])
+            halves = [
+                (np.array([(-a, -c), (0.0, -c), (0.0, c), (-a, c)]), (-1.0, 0.0)),
+                (np.array([(0.0, -c), (a, -c), (a, c), (0.0, c)]), (1.0, 0.0)),
+            ]
         ridge = to_world(rl * scale @ r.T + (ox, oy))
+        planes = [(to_world(q * scale @ r.T + (ox, oy)), rot @ (r @ np.asarray(n))) for q, n in halves]
     facade, glass = palette.facade(rng)
     roof_rgb = palette.roof(rng, style)
     if roof_type == "gable" and rng.random() < 0.7:
@@ -494,8 +506,8 @@ def _lot_building(
             part = parts[int(rng.integers(len(parts)))]
             bw = rng.uniform(1.0, 4.0) * px
             bd = rng.uniform(1.0, 4.0) * px
-            if part[2] - part[0] < bw + 2 * px or part[3] - part[1] < bd + 2 * px:
-                continue
+            if min(bw, bd) < 2.0 or part[2] - part[0] < bw + 2 * px or part[3] - part[1] < bd + 2 * px:
+                continue  # too small to see, or no room
             x = rng.uniform(part[0] + px + bw / 2, part[2] - px - bw / 2)
             y = rng.uniform(part[1] + px + bd / 2, part[3] - px - bd / 2)
             q = _rect_quad(x - bw / 2, y - bd / 2, x + bw / 2, y + bd / 2) @ r.T + (ox, oy)
@@ -508,6 +520,7 @@ def _lot_building(
         shape=kind,
         roof_type=roof_type,
         ridge_axis=ridge,
+        gable_planes=planes,
         roof_rgb=roof_rgb,
         facade_rgb=facade,
         clutter=clutter,

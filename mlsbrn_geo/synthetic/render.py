@@ -23,7 +23,7 @@ from ..geometry import (
     map_vector_to_pixel,
     sensor_azimuth_from_offset_angle,
 )
-from .draw import BuildingDraw, draw_building, draw_shadow, prepare_building
+from .draw import BuildingDraw, DrawContext, draw_building, draw_shadow, prepare_building
 from .layout import Layout, generate_layout
 from .noise import fractal_noise
 from .spec import UINT16_MAX_VALUE, SceneSpec, max_height_m, utm_zone
@@ -117,6 +117,20 @@ class SceneModel:
     order: np.ndarray  # painter's order (far from the sensor first)
     seed_key: int
     _draws: Dict[int, BuildingDraw] = field(default_factory=dict, repr=False)
+
+    @property
+    def draw_context(self) -> DrawContext:
+        ctx = self._draws.get(-1)
+        if ctx is None:
+            ctx = DrawContext(self)
+            self._draws[-1] = ctx  # type: ignore[assignment]
+        return ctx  # type: ignore[return-value]
+
+    def release_draws(self, below_row: float) -> None:
+        """Forget the cached draw lists of buildings that cannot reach rows at or below ``below_row``."""
+        done = [i for i in self._draws if i >= 0 and self.influence[i, 3] < below_row]
+        for i in done:
+            del self._draws[i]
 
     def draw_list(self, i: int) -> BuildingDraw:
         """The prepared draw list of layout building ``i`` (computed once, then cached)."""
@@ -403,7 +417,7 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     # cast shadows on the ground (sky light only), from buildings and trees
     sel = _select(model, win)
     draws = [model.draw_list(int(i)) for i in sel]
-    off = np.array([cv_.c0 * _ONE, cv_.r0 * _ONE], dtype=np.int64)
+    off = np.array([cv_.c0 * _ONE, cv_.r0 * _ONE], dtype=np.int32)
     sh_vec = np.asarray(model.shadow_per_m)
     shadow = np.zeros((cv_.h, cv_.w), dtype=np.float32)
     for bd in draws:
