@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 
 import pytest
+from conftest import core_gpkg_problem
 
 pytest.importorskip(
     "qgis.core", reason="QGIS's Python (python3-qgis) is not importable; run scripts/test_qgis.sh"
@@ -227,3 +228,23 @@ def test_evaluate_accepts_layers_that_are_not_plain_files(plugin, scene, tmp_pat
         QgsProject.instance().removeMapLayers([memory.id(), half.id()])
     assert results["PRECISION"] > 0.8  # what is there is right ...
     assert results["RECALL"] == pytest.approx(len(keep) / scene.n_buildings, abs=0.1)  # ... half is missing
+
+
+def test_empty_model_means_the_embedded_default_model(plugin, scene, tmp_path):
+    from qgis.core import QgsProcessingException
+
+    from mlsbrn_geo.api import DEFAULT_MODEL
+
+    out = tmp_path / "default.gpkg"
+    params = {"INPUT": str(scene.image), "OUTPUT": str(out)}  # no MODEL
+    if not DEFAULT_MODEL.is_file():  # no trained model embedded in this checkout: the core says so
+        feedback = RecordingFeedback()
+        with pytest.raises(QgsProcessingException) as raised:
+            _run("mlsbrn:reconstruct", params, feedback)
+        assert "no default model is embedded" in _error_text(raised, feedback)
+        assert not out.exists()
+    else:
+        if core_gpkg_problem():
+            pytest.xfail(core_gpkg_problem())
+        results = _run("mlsbrn:reconstruct", params)
+        assert out.is_file() and results["N_BUILDINGS"] >= 0
