@@ -6,6 +6,7 @@ from dataclasses import dataclass
 from typing import List, Optional, Sequence, Tuple
 
 import numpy as np
+import shapely
 from affine import Affine
 from shapely.geometry import Polygon
 
@@ -83,40 +84,63 @@ class Scene:
         return self.spec.shape[1]
 
 
-def _bbox(poly: Polygon) -> BBox:
-    x0, y0, x1, y1 = poly.bounds
-    return (float(x0), float(y0), float(x1), float(y1))
+def _polygons(rings_per_building: List[List[np.ndarray]]) -> List[Polygon]:
+    """Shapely polygons, built vectorised for the hole-less majority."""
+    out: List[Optional[Polygon]] = [None] * len(rings_per_building)
+    simple = [k for k, rr in enumerate(rings_per_building) if len(rr) == 1]
+    if simple:
+        exts = [rings_per_building[k][0] for k in simple]
+        idx = np.repeat(np.arange(len(exts)), [len(e) for e in exts])
+        shells = shapely.linearrings(np.concatenate(exts), indices=idx)
+        for k, poly in zip(simple, shapely.polygons(shells)):
+            out[k] = poly
+    for k, rr in enumerate(rings_per_building):
+        if len(rr) > 1:
+            out[k] = Polygon(rr[0], rr[1:])
+    return out  # type: ignore[return-value]
 
 
 def collect_truth(model: SceneModel) -> List[BuildingTruth]:
     """Ground truth of the buildings whose footprint or roof overlaps the image."""
     h_img, w_img = model.shape
-    out: List[BuildingTruth] = []
     blds = model.layout.buildings
-    lin = np.array([model.horizontal_rgb(b.roof_rgb) for b in blds]).reshape(-1, 3)
-    disp = model.to_display(lin) if len(blds) else np.zeros((0, 3))
-    for i, b in enumerate(blds):
-        v = model.offsets[i]
-        ext = b.rings[0]
-        fb = (float(ext[:, 0].min()), float(ext[:, 1].min()), float(ext[:, 0].max()), float(ext[:, 1].max()))
-        rb = (fb[0] + v[0], fb[1] + v[1], fb[2] + v[0], fb[3] + v[1])
+    if not blds:
+        return []
+    lens = [len(b.rings[0]) for b in blds]
+    coords = np.concatenate([b.rings[0] for b in blds])
+    starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
+    fmin = np.minimum.reduceat(coords, starts, axis=0)
+    fmax = np.maximum.reduceat(coords, starts, axis=0)
+    v = model.offsets
+    bmin = np.minimum(fmin, fmin + v)
+    bmax = np.maximum(fmax, fmax + v)
+    keep = np.flatnonzero((bmax[:, 0] > 0) & (bmin[:, 0] < w_img) & (bmax[:, 1] > 0) & (bmin[:, 1] < h_img))
+    if not len(keep):
+        return []
+    kept = [blds[i] for i in keep]
+    lin = np.array([model.horizontal_rgb(b.roof_rgb) for b in kept]).reshape(-1, 3)
+    disp = model.to_display(lin)
+    foots = _polygons([b.rings for b in kept])
+    # the roof is the footprint translated by the offset (the same float additions as the renderer)
+    roofs = _polygons([[r + v[i] for r in b.rings] for i, b in zip(keep, kept)])
+    out: List[BuildingTruth] = []
+    for k, (i, b) in enumerate(zip(keep, kept)):
+        vi = v[i]
+        fb = (float(fmin[i, 0]), float(fmin[i, 1]), float(fmax[i, 0]), float(fmax[i, 1]))
+        rb = (fb[0] + float(vi[0]), fb[1] + float(vi[1]), fb[2] + float(vi[0]), fb[3] + float(vi[1]))
         bb = (min(fb[0], rb[0]), min(fb[1], rb[1]), max(fb[2], rb[2]), max(fb[3], rb[3]))
-        if bb[2] <= 0 or bb[0] >= w_img or bb[3] <= 0 or bb[1] >= h_img:
-            continue
-        fp = Polygon(ext, b.rings[1:])
-        roof = Polygon(ext + v, [r + v for r in b.rings[1:]])  # the footprint translated by the offset
         truncated = bb[0] < 0 or bb[1] < 0 or bb[2] > w_img or bb[3] > h_img
-        rgb = disp[i] if b.roof_type == "flat" else np.full(disp.shape[-1], np.nan)
+        rgb = disp[k] if b.roof_type == "flat" else np.full(disp.shape[-1], np.nan)
         out.append(
             BuildingTruth(
                 id=b.id,
-                footprint=fp,
-                roof=roof,
-                offset_px=(float(v[0]), float(v[1])),
+                footprint=foots[k],
+                roof=roofs[k],
+                offset_px=(float(vi[0]), float(vi[1])),
                 height_m=float(b.height_m),
                 building_bbox=bb,
-                footprint_bbox=_bbox(fp),
-                roof_bbox=_bbox(roof),
+                footprint_bbox=fb,
+                roof_bbox=rb,
                 truncated=bool(truncated),
                 style=b.style,
                 shape=b.shape,
