@@ -248,3 +248,42 @@ def test_empty_model_means_the_embedded_default_model(plugin, scene, tmp_path):
             pytest.xfail(core_gpkg_problem())
         results = _run("mlsbrn:reconstruct", params)
         assert out.is_file() and results["N_BUILDINGS"] >= 0
+
+
+@pytest.mark.usefixtures("core_writes_gpkg")
+def test_runs_inside_a_graphical_model_and_supports_batch(plugin, scene, tmp_path):
+    from qgis.core import (
+        QgsApplication,
+        QgsProcessingAlgorithm,
+        QgsProcessingModelAlgorithm,
+        QgsProcessingModelChildAlgorithm,
+        QgsProcessingModelChildParameterSource,
+        QgsProcessingModelOutput,
+        QgsProcessingModelParameter,
+        QgsProcessingParameterRasterLayer,
+    )
+
+    alg = QgsApplication.processingRegistry().algorithmById("mlsbrn:reconstruct")
+    assert alg.flags() & QgsProcessingAlgorithm.FlagSupportsBatch
+    assert alg.flags() & QgsProcessingAlgorithm.FlagCanCancel
+
+    model = QgsProcessingModelAlgorithm("buildings model", "tests")
+    model.addModelParameter(
+        QgsProcessingParameterRasterLayer("image", "Image"), QgsProcessingModelParameter("image")
+    )
+    child = QgsProcessingModelChildAlgorithm("mlsbrn:reconstruct")
+    child.setChildId("reconstruct")
+    child.addParameterSources("INPUT", [QgsProcessingModelChildParameterSource.fromModelParameter("image")])
+    child.addParameterSources(
+        "MODEL", [QgsProcessingModelChildParameterSource.fromStaticValue(str(scene.model))]
+    )
+    output = QgsProcessingModelOutput("buildings")
+    output.setChildOutputName("OUTPUT")
+    output.setChildId("reconstruct")
+    child.setModelOutputs({"buildings": output})
+    model.addChildAlgorithm(child)
+    out = tmp_path / "model.gpkg"
+    results = _run(model, {"image": str(scene.image), "reconstruct:buildings": str(out)})
+    assert out.is_file()
+    assert results["reconstruct:buildings"] == str(out)
+    assert _buildings_layer(out).featureCount() == scene.n_buildings
