@@ -21,6 +21,7 @@ from typing import Any, Dict, Optional, Sequence, Union
 
 import geopandas as gpd
 import numpy as np
+import rasterio
 
 from . import __version__, geometry
 from .buildings import BuildingOptions, assemble
@@ -140,6 +141,19 @@ def load_model(
     return OnnxModel(model, providers=providers, threads=threads)
 
 
+def _gdal_options(source: RasterSource) -> Dict[str, Any]:
+    """Bound GDAL's block cache (default 5 % of RAM) so that memory does not grow with the image.
+
+    Two rows of blocks are enough for the overlapping windows; ``GDAL_CACHEMAX`` set by the user wins.
+    """
+    if "GDAL_CACHEMAX" in os.environ:
+        return {}
+    bh = source.ds.block_shapes[0][0]
+    row = source.width * bh * len(set(source.bands)) * np.dtype(source.dtype).itemsize
+    # rasterio passes an integer GDAL_CACHEMAX to GDALSetCacheMax: bytes, not megabytes.
+    return {"GDAL_CACHEMAX": int(min(512, max(64, 2 * row / 2**20)) * 2**20)}
+
+
 def _angle_to_source_axes(sin_cos: Sequence[float], scale: Sequence[float]) -> float:
     """A tile-axes direction (sin, cos) -> degrees in source image axes (tiles are scaled, not rotated)."""
     s, c = float(sin_cos[0]), float(sin_cos[1])
@@ -199,37 +213,40 @@ def reconstruct(
         raise InputError("tolerance_m and min_area_m2 must be >= 0")
     if score_threshold is not None and not 0.0 <= score_threshold <= 1.0:
         raise InputError(f"score_threshold={score_threshold}: give a value in [0, 1]")
+    if hasattr(image, "name") and hasattr(image, "read") and not isinstance(image, RasterSource):
+        image = image.name  # an open rasterio dataset: reopen it by name (windows, masks, tags)
     predictor = load_model(model, providers, threads)
     meta = predictor.metadata
     own_source = not isinstance(image, RasterSource)
     source = RasterSource(image, bands=bands, pixel_coords=pixel_coords) if own_source else image
     try:
-        return _run(
-            source,
-            predictor,
-            meta,
-            t_start,
-            dict(
-                score_threshold=score_threshold,
-                regularise=regularise,
-                tolerance_m=tolerance_m,
-                min_area_m2=min_area_m2,
-                footprint_source=footprint_source,
-                angle_mode=angle_mode,
-                off_nadir_deg=off_nadir_deg,
-                sensor_azimuth_deg=sensor_azimuth_deg,
-                bands=bands,
-                pixel_coords=pixel_coords,
-                out_crs=str(out_crs) if out_crs is not None else None,
-                tile_overlap_px=tile_overlap_px,
-                threads=threads,
-                providers=list(providers or []),
-            ),
-            out_crs,
-            dem,
-            progress,
-            cancel,
-        )
+        with rasterio.Env(**_gdal_options(source)):
+            return _run(
+                source,
+                predictor,
+                meta,
+                t_start,
+                dict(
+                    score_threshold=score_threshold,
+                    regularise=regularise,
+                    tolerance_m=tolerance_m,
+                    min_area_m2=min_area_m2,
+                    footprint_source=footprint_source,
+                    angle_mode=angle_mode,
+                    off_nadir_deg=off_nadir_deg,
+                    sensor_azimuth_deg=sensor_azimuth_deg,
+                    bands=bands,
+                    pixel_coords=pixel_coords,
+                    out_crs=str(out_crs) if out_crs is not None else None,
+                    tile_overlap_px=tile_overlap_px,
+                    threads=threads,
+                    providers=list(providers or []),
+                ),
+                out_crs,
+                dem,
+                progress,
+                cancel,
+            )
     finally:
         if own_source:
             source.close()
