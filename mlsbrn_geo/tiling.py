@@ -406,3 +406,25 @@ def required_overlap(max_building_px: int, tile_size: int, requested: Optional[i
     """The overlap (model px): the requested one, else the model's biggest building, capped at half a tile."""
     ov = int(requested) if requested is not None else int(max_building_px)
     return max(0, min(ov, tile_size // 2))
+
+
+def run_job(
+    image: str,
+    model: str,
+    job: Dict[str, Any],
+    params: Optional[Dict[str, Any]] = None,
+    bands: Optional[Sequence[int]] = None,
+    pixel_coords: bool = False,
+) -> Dict[str, Any]:
+    """A tile job from plain data (paths + dicts) to plain data, for a worker on another machine.
+
+    The worker opens the image and the model itself; the scene-wide stretch is recomputed identically
+    from the same decimated read, so results equal those of an in-process run.
+    """
+    from .model import OnnxModel
+    from .raster import RasterSource
+
+    predictor = OnnxModel(model)
+    with RasterSource(image, bands=bands, pixel_coords=pixel_coords) as src:
+        res = run_tile(src, predictor, TileJob.from_dict(job), PostParams(**(params or {})))
+    return res.to_dict()

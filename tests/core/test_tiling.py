@@ -119,3 +119,25 @@ def test_merge_suppresses_cross_tile_duplicates_only():
     m = merge_tiles([a, b])
     assert len(m["footprints"]) == 2
     assert sorted(m["heights"].tolist()) == [6.0, 7.0]  # the higher-scored duplicate wins
+
+
+def test_run_job_from_plain_data_matches_in_process(tmp_path):
+    pytest.importorskip("onnx")
+    from dataclasses import asdict
+
+    from _scenes import fixture_onnx
+
+    from mlsbrn_geo.model import OnnxModel
+    from mlsbrn_geo.tiling import run_job
+
+    truth = write_scene(tmp_path / "a.tif", size=300, n=2, dtype="uint16")
+    model = fixture_onnx(tmp_path / "m.onnx")
+    plan = plan_tiles(300, 300, 128, 48)
+    job = plan.jobs[4]
+    remote = TileBuildings.from_dict(
+        json.loads(json.dumps(run_job(str(truth.path), str(model), job.to_dict(), asdict(PostParams()))))
+    )
+    with RasterSource(truth.path) as src:
+        local = run_tile(src, OnnxModel(model), job, PostParams())
+    assert len(remote) == len(local) == 1
+    assert remote.footprints[0].equals(local.footprints[0])
