@@ -21,9 +21,24 @@ PathLike = Union[str, "os.PathLike[str]"]
 RUN_TABLE = "mlsbrn_run"
 
 
+def _engine() -> str:
+    """The vector I/O engine geopandas will use: pyogrio where importable, else fiona (geopandas 0.12)."""
+    try:
+        import pyogrio  # noqa: F401
+    except ImportError:
+        return "fiona"
+    return "pyogrio"
+
+
 def _write_layer(gdf: gpd.GeoDataFrame, path: str, layer: str, append: bool) -> None:
-    kwargs: Dict[str, Any] = {"layer": layer, "driver": "GPKG"}
-    if append:
+    """Write one layer; with ``append`` a further layer goes into the existing GeoPackage.
+
+    pyogrio adds a layer with ``mode="a"``. fiona 1.9 (QGIS's Debian Python) fails on ``mode="a"`` for a
+    layer that does not exist yet ("NULL pointer error") and instead adds a layer with the default ``"w"``.
+    """
+    engine = _engine()
+    kwargs: Dict[str, Any] = {"layer": layer, "driver": "GPKG", "engine": engine}
+    if append and engine == "pyogrio":
         kwargs["mode"] = "a"
     if len(gdf) == 0:
         kwargs["geometry_type"] = "Polygon"  # an empty layer still gets its type (pyogrio / fiona alike)

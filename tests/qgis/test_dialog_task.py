@@ -24,7 +24,6 @@ def image_layer(scene, iface):
     QgsProject.instance().removeAllMapLayers()
 
 
-@pytest.mark.usefixtures("core_writes_gpkg")
 def test_button_opens_the_dialog_and_the_task_adds_a_layer_styled_by_height(
     plugin, iface, scene, image_layer, tmp_path
 ):

@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 
 import pytest
-from conftest import core_gpkg_problem
 
 pytest.importorskip(
     "qgis.core", reason="QGIS's Python (python3-qgis) is not importable; run scripts/test_qgis.sh"
@@ -65,7 +64,6 @@ def _buildings_layer(path):
     return layer
 
 
-@pytest.mark.usefixtures("core_writes_gpkg")
 def test_reconstruct_gives_buildings_with_crs_fields_and_plausible_count(plugin, scene, tmp_path):
     out = tmp_path / "buildings.gpkg"
     cityjson = tmp_path / "buildings.city.json"
@@ -91,7 +89,6 @@ def test_reconstruct_gives_buildings_with_crs_fields_and_plausible_count(plugin,
     assert not feedback.errors
 
 
-@pytest.mark.usefixtures("core_writes_gpkg")
 def test_the_default_output_is_a_loadable_geopackage_layer(plugin, scene):
     from qgis.core import QgsVectorLayer
 
@@ -106,7 +103,6 @@ def test_the_default_output_is_a_loadable_geopackage_layer(plugin, scene):
     assert "height_m" in layer.fields().names()
 
 
-@pytest.mark.usefixtures("core_writes_gpkg")
 def test_parameters_reach_the_core(plugin, scene, tmp_path):
     from qgis.core import QgsProcessingException
 
@@ -195,7 +191,6 @@ def test_bad_model_file_is_a_clear_error(plugin, scene, tmp_path):
     assert "not a valid ONNX file" in _error_text(raised, feedback)
 
 
-@pytest.mark.usefixtures("core_writes_gpkg")
 def test_evaluate_against_reference_footprints(plugin, scene, tmp_path):
     out = tmp_path / "pred.gpkg"
     _run("mlsbrn:reconstruct", {"INPUT": str(scene.image), "MODEL": str(scene.model), "OUTPUT": str(out)})
@@ -210,7 +205,6 @@ def test_evaluate_against_reference_footprints(plugin, scene, tmp_path):
     assert saved["strict"]["f1"] == pytest.approx(results["F1"])
 
 
-@pytest.mark.usefixtures("core_writes_gpkg")
 def test_evaluate_accepts_layers_that_are_not_plain_files(plugin, scene, tmp_path):
     from qgis.core import QgsFeatureRequest, QgsProject, QgsVectorLayer
 
@@ -244,13 +238,10 @@ def test_empty_model_means_the_embedded_default_model(plugin, scene, tmp_path):
         assert "no default model is embedded" in _error_text(raised, feedback)
         assert not out.exists()
     else:
-        if core_gpkg_problem():
-            pytest.xfail(core_gpkg_problem())
         results = _run("mlsbrn:reconstruct", params)
         assert out.is_file() and results["N_BUILDINGS"] >= 0
 
 
-@pytest.mark.usefixtures("core_writes_gpkg")
 def test_runs_inside_a_graphical_model_and_supports_batch(plugin, scene, tmp_path):
     from qgis.core import (
         QgsApplication,

@@ -72,7 +72,6 @@ def test_qgis_process_lists_the_plugin_algorithms(profile):
     assert "mlsbrn:evaluate" in proc.stdout
 
 
-@pytest.mark.usefixtures("core_writes_gpkg")
 def test_qgis_process_runs_the_reconstruction(profile, scene, tmp_path):
     out = tmp_path / "cli.gpkg"
     proc = _qgis_process(
