@@ -145,7 +145,9 @@ def test_mixed_batch_and_h_pseudo_boxes_use_detached_pbc():
     tan, sc = model._image_heads(feats)
     det = model.detection_targets(targets, tan, sc, (128, 128))
     assert not det[1]["boxes"].requires_grad
-    v = lv.pseudo_offsets_h(targets[1]["heights"].numpy(), 0.6, float(tan[1]), sc[1].detach().numpy())
+    v = lv.pseudo_offsets_h(
+        targets[1]["heights"].numpy(), 0.6, float(tan[1].detach()), sc[1].detach().numpy()
+    )
     exp = lv.pseudo_boxes_h(
         targets[1]["footprint_boxes"], torch.as_tensor(v, dtype=torch.float32), (128, 128)
     )

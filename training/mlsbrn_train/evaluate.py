@@ -16,7 +16,7 @@ from typing import Dict, List, Optional, Sequence
 
 import cv2
 import numpy as np
-from shapely.geometry import Polygon
+from shapely.geometry import Polygon, box
 
 from mlsbrn_geo.contract import INPUT_NAME, OUTPUT_NAMES, ModelMetadata
 from mlsbrn_geo.errors import InputError
@@ -67,11 +67,11 @@ def footprints_from_outputs(
         s = float(out["scores"][i])
         if s < score_threshold:
             continue
-        box = out["boxes"][i]
+        bbox = out["boxes"][i]
         if use_rofe:
-            poly = mask_to_polygon(out["footprint_masks"][i, 0], box, mask_threshold)
+            poly = mask_to_polygon(out["footprint_masks"][i, 0], bbox, mask_threshold)
         else:
-            roof = mask_to_polygon(out["roof_masks"][i, 0], box, mask_threshold)
+            roof = mask_to_polygon(out["roof_masks"][i, 0], bbox, mask_threshold)
             poly = None
             if roof is not None:
                 from shapely import affinity
@@ -148,7 +148,8 @@ def evaluate_samples(
         s = _fit_tile(s, predictor.tile_size)
         out = predictor(s.image)
         polys, scores, offs, hts = footprints_from_outputs(out, score_threshold, use_rofe=use_rofe)
-        gt_polys = [Polygon(b.footprint).buffer(0) for b in s.buildings]
+        tile = box(0, 0, s.image.shape[1], s.image.shape[0])  # truth clipped to the tile, like predictions
+        gt_polys = [Polygon(b.footprint).buffer(0).intersection(tile) for b in s.buildings]
         gt_off = np.array([b.offset_px if b.offset_px is not None else (np.nan, np.nan) for b in s.buildings])
         gt_h = np.array([b.height_m if b.height_m is not None else np.nan for b in s.buildings])
         theta, phi = s.image_angles()

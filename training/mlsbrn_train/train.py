@@ -213,6 +213,8 @@ def train(
         num_workers=cfg.data.num_workers,
         persistent_workers=False,
     )
+    if not resume and (out / "losses.csv").exists():
+        (out / "losses.csv").unlink()  # a fresh run starts a fresh log
     logger = _Logger(out, tensorboard)
     bar = None
     if progress:

@@ -52,14 +52,14 @@ class Sample:
         return replace(self, **changes)
 
     def image_angles(self):
-        """(off_nadir_deg, offset_angle_deg) or (None, None): from offsets + heights when present
-        (reference PBC target), else the stated angles."""
+        """(off_nadir_deg, offset_angle_deg) or (None, None): the stated angles when the source gives
+        them (exact, synthetic), else derived from offsets + heights (the reference PBC target)."""
+        if self.off_nadir_deg is not None and self.offset_angle_deg is not None:
+            return float(self.off_nadir_deg), float(self.offset_angle_deg)
         if self.has_offsets and self.has_heights and self.buildings:
             offs = np.array([b.offset_px for b in self.buildings], dtype=np.float64).reshape(-1, 2)
             hs = np.array([b.height_m for b in self.buildings], dtype=np.float64)
             theta, phi = geometry.image_angles_from_offsets(offs, hs, self.gsd_m)
             if np.isfinite(theta) and np.isfinite(phi):
                 return theta, phi
-        if self.off_nadir_deg is not None and self.offset_angle_deg is not None:
-            return float(self.off_nadir_deg), float(self.offset_angle_deg)
         return None, None

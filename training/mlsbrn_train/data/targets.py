@@ -4,25 +4,27 @@ from __future__ import annotations
 
 from typing import Dict, List, Tuple
 
-import cv2
 import numpy as np
 import torch
+from affine import Affine
+from rasterio import features
+from shapely.geometry import Polygon
 
 from ..levels import LEVEL_INDEX
 from .sample import Sample
-
-_SHIFT = 4  # sub-pixel bits for cv2.fillPoly
 
 
 def rasterize(poly: np.ndarray, size_hw: Tuple[int, int]) -> np.ndarray:
     """Polygon ``[V, 2]`` (continuous px, corner origin) -> uint8 mask; a pixel is in when its centre is."""
     h, w = size_hw
-    m = np.zeros((h, w), np.uint8)
     if poly is None or len(poly) < 3:
-        return m
-    pts = np.round((np.asarray(poly, np.float64) - 0.5) * (1 << _SHIFT)).astype(np.int32)
-    cv2.fillPoly(m, [pts.reshape(-1, 1, 2)], 1, lineType=cv2.LINE_8, shift=_SHIFT)
-    return m
+        return np.zeros((h, w), np.uint8)
+    geom = Polygon(np.asarray(poly, np.float64)).buffer(0)
+    if geom.is_empty:
+        return np.zeros((h, w), np.uint8)
+    return features.rasterize(
+        [(geom, 1)], out_shape=(h, w), transform=Affine.identity(), fill=0, dtype="uint8"
+    )
 
 
 def poly_box(poly: np.ndarray) -> np.ndarray:

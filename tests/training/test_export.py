@@ -1,0 +1,97 @@
+"""ONNX export of the contract: loads in onnxruntime, metadata validates, torch/onnxruntime parity."""
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import pytest
+import torch
+from mlsbrn_train.config import (
+    DataConfig,
+    ModelConfig,
+    ScheduleConfig,
+    TrainConfig,
+    load_config,
+    packaged_config,
+)
+from mlsbrn_train.export import export_model
+from mlsbrn_train.model import build_model
+from mlsbrn_train.train import train
+from train_fixtures import toy_sample
+
+from mlsbrn_geo.contract import INPUT_NAME, OUTPUT_NAMES, ModelMetadata
+
+# Parity tolerances (float32, same detections): boxes 1e-2 px, probabilities 1e-3, offsets 1e-2 px,
+# heights 1e-2 m, image angles 1e-4.
+TOL = {
+    "boxes": 1e-2,
+    "scores": 1e-3,
+    "roof_masks": 1e-3,
+    "footprint_masks": 1e-3,
+    "offsets": 1e-2,
+    "heights": 1e-2,
+    "off_nadir_tan": 1e-4,
+    "offset_angle_sincos": 1e-4,
+}
+
+
+def _parity(model, path, image):
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert [i.name for i in sess.get_inputs()] == [INPUT_NAME]
+    assert [o.name for o in sess.get_outputs()] == OUTPUT_NAMES
+    got = dict(zip(OUTPUT_NAMES, sess.run(OUTPUT_NAMES, {INPUT_NAME: image})))
+    with torch.no_grad():
+        ref = {k: v.numpy() for k, v in model.eval()(torch.from_numpy(image))[0].items()}
+    assert got["boxes"].shape == ref["boxes"].shape, "different number of detections"
+    for name in OUTPUT_NAMES:
+        assert got[name].shape == ref[name].shape, name
+        if got[name].size:
+            assert np.abs(got[name] - ref[name]).max() <= TOL[name], name
+    return got
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    d = tmp_path_factory.mktemp("exp")
+    cfg = TrainConfig(
+        model=ModelConfig(backbone="tiny", fpn_channels=32, anchor_scale=4.0),
+        data=DataConfig(tile_size=128),
+        schedule=ScheduleConfig(steps=3, batch_size=1, warmup_iters=1),
+    )
+    train(cfg, d, source=lambda i: toy_sample(i, size=128), progress=False, tensorboard=False)
+    from mlsbrn_train.train import load_model
+
+    model = load_model(d / "last.pt")
+    path = d / "m.onnx"
+    meta = export_model(model, cfg, path, model_version="test")
+    return model, cfg, path, meta
+
+
+def test_export_metadata_validates(trained):
+    _model, cfg, path, meta = trained
+    props = {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+    back = ModelMetadata.from_props(props)
+    assert back.tile_size == 128 and back.gsd_m == pytest.approx(0.6) and back.model_version == "test"
+    assert back.modules == cfg.model.modules() and back.mask_size == 28
+    assert onnx.load(str(path)).opset_import[0].version >= 17
+
+
+def test_parity_random_and_scene(trained):
+    model, _cfg, path, _meta = trained
+    rng = np.random.default_rng(0)
+    _parity(model, path, (rng.random((1, 3, 128, 128)) * 255).astype(np.float32))
+    img = toy_sample(42, size=128).image.transpose(2, 0, 1)[None].astype(np.float32)
+    got = _parity(model, path, img)
+    assert got["scores"].shape[0] > 0
+    assert got["roof_masks"].min() >= 0 and got["roof_masks"].max() <= 1
+
+
+@pytest.mark.slow
+def test_cpu_small_config_exports_with_parity(tmp_path):
+    cfg = load_config(packaged_config("cpu_small"))
+    cfg.data.tile_size = 256  # same network; a smaller tile keeps the test quick
+    torch.manual_seed(0)
+    model = build_model(cfg.model, gsd_m=cfg.data.gsd_m).eval()
+    path = tmp_path / "cpu_small.onnx"
+    export_model(model, cfg, path)
+    img = toy_sample(1, size=256, n=6).image.transpose(2, 0, 1)[None].astype(np.float32)
+    _parity(model, path, img)

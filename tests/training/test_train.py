@@ -1,0 +1,159 @@
+"""Training loop: every level trains, logs, checkpoints; resume is exact; configs; CLI."""
+
+import csv
+import json
+
+import pytest
+import torch
+from mlsbrn_train.cli import main
+from mlsbrn_train.config import (
+    DataConfig,
+    ModelConfig,
+    ScheduleConfig,
+    TrainConfig,
+    config_from_dict,
+    list_packaged,
+    load_config,
+    packaged_config,
+)
+from mlsbrn_train.train import load_model, lr_lambda, train
+from train_fixtures import toy_sample, with_level, write_bonai
+
+from mlsbrn_geo.errors import InputError
+
+TINY = ModelConfig(
+    backbone="tiny", fpn_channels=32, anchor_scale=4.0, roi_batch_per_image=64, rpn_batch_per_image=64
+)
+LEVELS = ["OH", "H", "N"]
+
+
+def _cfg(steps=4, **kw):
+    return TrainConfig(
+        model=TINY,
+        data=DataConfig(tile_size=96),
+        schedule=ScheduleConfig(steps=steps, batch_size=2, warmup_iters=2, **kw),
+        log_every=1,
+        ckpt_every=2,
+    )
+
+
+def _source(i):
+    return with_level(toy_sample(i % 5, size=96, n=2, side=(20, 30)), LEVELS[i % 3])
+
+
+def test_tiny_trains_at_every_level(tmp_path):
+    last = train(_cfg(steps=3), tmp_path, source=_source, progress=False)
+    assert all(v == v for v in last.values())  # no NaN
+    rows = list(csv.DictReader(open(tmp_path / "losses.csv")))
+    assert len(rows) == 3
+    for term in (
+        "rpn_objectness",
+        "box_cls",
+        "roof_mask",
+        "offset",
+        "rofe",
+        "height",
+        "off_nadir",
+        "offset_angle",
+        "lr",
+    ):
+        assert term in rows[0]
+    assert (tmp_path / "last.pt").is_file() and (tmp_path / "config.json").is_file()
+    assert any(p.name.startswith("events") for p in (tmp_path / "tb").iterdir())
+
+
+def test_resume_continues_with_identical_state(tmp_path):
+    a, b = tmp_path / "a", tmp_path / "b"
+    train(_cfg(steps=4), a, source=_source, progress=False)
+    train(_cfg(steps=4), b, source=_source, progress=False, max_steps=2)
+    train(_cfg(steps=4), b, source=_source, progress=False, resume=True)
+    sa = torch.load(a / "last.pt", weights_only=False)
+    sb = torch.load(b / "last.pt", weights_only=False)
+    assert sa["step"] == sb["step"] == 4
+    for k, v in sa["model"].items():
+        torch.testing.assert_close(sb["model"][k], v, rtol=0, atol=1e-6, msg=k)
+    assert sa["scheduler"] == sb["scheduler"]
+    assert torch.equal(sa["rng"]["torch"], sb["rng"]["torch"])
+    ra = list(csv.DictReader(open(a / "losses.csv")))
+    rb = list(csv.DictReader(open(b / "losses.csv")))
+    assert [r["step"] for r in rb] == ["1", "2", "3", "4"]
+    for x, y in zip(ra, rb):
+        assert float(x["total"]) == pytest.approx(float(y["total"]), rel=1e-5)
+
+
+def test_resume_without_checkpoint_is_explained(tmp_path):
+    with pytest.raises(InputError, match="no checkpoint"):
+        train(_cfg(), tmp_path, source=_source, progress=False, resume=True)
+
+
+def test_schedule_warmup_and_steps():
+    f = lr_lambda(_cfg(steps=100, milestones=(0.5, 0.9)))
+    assert f(0) == pytest.approx(0.001)
+    assert f(1) > f(0) and f(2) == pytest.approx(1.0)
+    assert f(49) == 1.0 and f(50) == pytest.approx(0.1) and f(95) == pytest.approx(0.01)
+
+
+def test_packaged_configs_load():
+    names = list_packaged()
+    for name in ("tiny", "cpu_small", "default_cpu", "paper", "loft_foa"):
+        assert name in names
+        cfg = load_config(packaged_config(name))
+        assert cfg.data.tile_size % 32 == 0
+    assert load_config(packaged_config("paper")).model.offset_convs == 10
+    loft = load_config(packaged_config("loft_foa")).model
+    assert not (loft.pbc or loft.rofe or loft.height)
+
+
+def test_bad_config_is_explained(tmp_path):
+    with pytest.raises(InputError, match="unknown keys.*bakbone"):
+        config_from_dict({"model": {"bakbone": "resnet18"}})
+    with pytest.raises(InputError, match="data.annotations"):
+        config_from_dict({"data": {"kind": "coco"}})
+    with pytest.raises(InputError, match="multiple of 32"):
+        config_from_dict({"data": {"tile_size": 100}})
+
+
+def test_cli_train_on_coco_split_then_evaluate_and_export(tmp_path, capsys):
+    samples = [toy_sample(i, size=96, n=2, side=(20, 30)) for i in range(4)]
+    ann = write_bonai(tmp_path, samples)
+    assert (
+        main(["split", str(ann), "-o", str(tmp_path / "split.json"), "--fractions", "0.5", "0.25", "0.25"])
+        == 0
+    )
+    cfg = {
+        "name": "cli-test",
+        "log_every": 1,
+        "ckpt_every": 10,
+        "model": {"backbone": "tiny", "fpn_channels": 32, "anchor_scale": 4},
+        "data": {
+            "kind": "coco",
+            "annotations": str(tmp_path / "split.json"),
+            "images": str(tmp_path / "images"),
+            "tile_size": 96,
+        },
+        "schedule": {"steps": 2, "batch_size": 2, "warmup_iters": 1},
+    }
+    (tmp_path / "cfg.json").write_text(json.dumps(cfg))  # JSON is valid YAML
+    (tmp_path / "cfg.yaml").write_text(json.dumps(cfg))
+    out = tmp_path / "run"
+    assert main(["train", str(tmp_path / "cfg.yaml"), "--out", str(out), "--quiet"]) == 0
+    assert load_model(out / "last.pt").train_step == 2
+    res = tmp_path / "eval.json"
+    assert main(["evaluate", str(out / "last.pt"), "--data", str(ann), "--json", str(res), "--quiet"]) == 0
+    summary = json.loads(res.read_text())
+    assert {
+        "strict",
+        "reference",
+        "offset_epe_px",
+        "height_mae_m",
+        "offset_angle_mae_deg",
+        "n_images",
+    } <= set(summary)
+    assert summary["n_images"] == 4
+    assert main(["export", str(out / "last.pt"), "-o", str(tmp_path / "m.onnx")]) == 0
+    capsys.readouterr()
+    assert (
+        main(["export", str(out / "last.pt"), "-o", str(tmp_path / "m.onnx")]) != 0
+    )  # exists, no --overwrite
+    assert "exists" in capsys.readouterr().err
+    assert main(["train", str(tmp_path / "missing.yaml")]) != 0
