@@ -96,115 +96,146 @@ def _fixed_vec(v: np.ndarray) -> np.ndarray:
 
 def prepare_building(model, b, v: np.ndarray) -> BuildingDraw:
     """The draw list of layout building ``b`` with offset ``v`` (px) in ``model``'s view and light."""
+    return prepare_buildings(model, [b], np.asarray(v, dtype=np.float64).reshape(1, 2))[0]
+
+
+def prepare_buildings(model, blds: List, offsets: np.ndarray) -> List[BuildingDraw]:
+    """Draw lists of many buildings at once (vectorised over all their vertices)."""
+    if not blds:
+        return []
     ctx: DrawContext = model.draw_context
     amb = ctx.amb
-    lengths = [len(r) for r in b.rings]
-    verts = b.rings[0] if len(lengths) == 1 else np.concatenate(b.rings)
-    nxt = _next_index(lengths)
+    nb = len(blds)
+    ring_len = [len(r) for b in blds for r in b.rings]
+    ring_bld = np.array([k for k, b in enumerate(blds) for _ in b.rings])
+    ring_hole = np.array([j > 0 for b in blds for j in range(len(b.rings))])
+    bld_nv = np.bincount(ring_bld, weights=ring_len, minlength=nb).astype(np.int64)
+    bld_start = np.concatenate([[0], np.cumsum(bld_nv)[:-1]])
+    verts = np.concatenate([r for b in blds for r in b.rings])
+    n_rings = len(ring_len)
+    ring_start = np.concatenate([[0], np.cumsum(ring_len)[:-1]])
+    vert_ring = np.repeat(np.arange(n_rings), ring_len)
+    vert_bld = ring_bld[vert_ring]
+    nxt = np.arange(len(verts)) + 1
+    ends = ring_start + np.asarray(ring_len)
+    nxt[ends - 1] = ring_start
     fixed = np.rint(verts * ONE - HALF).astype(np.int32)
-    if len(lengths) == 1:
-        rings_fx = [fixed]
-    else:
-        cuts = np.cumsum(lengths)[:-1]
-        rings_fx = np.split(fixed, cuts)
-    dv = _fixed_vec(v)
-    ds = _fixed_vec(ctx.shadow_per_m * b.height_m)
     fixed_n = fixed[nxt]
+    heights = np.array([b.height_m for b in blds])
+    dv_b = np.rint(offsets * ONE).astype(np.int32)
+    ds_b = np.rint(ctx.shadow_per_m[None, :] * heights[:, None] * ONE).astype(np.int32)
+    mag_b = np.hypot(offsets[:, 0], offsets[:, 1])
 
-    # shadow: the footprint swept along the shadow vector
-    hull = None
-    ends: List[np.ndarray] = []
-    quads = np.zeros((0, 4, 2), dtype=np.int32)
-    convex = b.shape in ("rect", "round") or (b.shape == "custom" and len(lengths) == 1 and _is_convex(verts))
-    if convex:
-        hull = cv2.convexHull(np.concatenate([fixed, fixed + ds])).reshape(-1, 2)
-    else:
-        ends = [r + ds for r in rings_fx]
-        quads = np.stack([fixed, fixed_n, fixed_n + ds, fixed + ds], axis=1)
-
-    # walls facing the sensor (outward normal against the offset), far ones first
+    # outward normals (away from the solid; holes point into the hole), visible = facing the sensor
     vn = verts[nxt]
     d = vn - verts
     cross = verts[:, 0] * vn[:, 1] - vn[:, 0] * verts[:, 1]
-    if len(lengths) == 1:
-        sgn = 1.0 if cross.sum() > 0 else -1.0
-    else:
-        starts = np.concatenate([[0], np.cumsum(lengths)[:-1]])
-        area = np.add.reduceat(cross, starts)
-        sgn = np.repeat(np.sign(area) * np.where(np.arange(len(lengths)) == 0, 1.0, -1.0), lengths)[:, None]
-    n = np.empty_like(d)
-    n[:, 0] = d[:, 1]
-    n[:, 1] = -d[:, 0]
-    n *= sgn
+    ring_sgn = np.sign(np.add.reduceat(cross, ring_start)) * np.where(ring_hole, -1.0, 1.0)
+    n = np.stack([d[:, 1], -d[:, 0]], axis=1) * ring_sgn[vert_ring][:, None]
     ln = np.hypot(n[:, 0], n[:, 1])
-    mag = math.hypot(float(v[0]), float(v[1]))
-    walls = np.zeros((0, 4, 2), dtype=np.int32)
-    wall_rgb = np.zeros((0, 3))
-    lines: List[Tuple[np.ndarray, Tuple[float, float, float]]] = []
-    if mag * ONE >= 1.0:
-        vis = np.flatnonzero(n @ ctx.u < -1e-9 * ln)
-        if len(vis):
-            depth = (verts[vis] + vn[vis]) @ ctx.u
-            vis = vis[np.argsort(-depth, kind="stable")]
-            fa, fe = fixed[vis], fixed_n[vis]
-            walls = np.stack([fa, fe, fe + dv, fa + dv], axis=1)
-            n_map = (n[vis] / ln[vis, None]) @ ctx.lin.T
-            n_map /= np.hypot(n_map[:, 0], n_map[:, 1])[:, None] + 1e-12
-            cos_inc = np.maximum(0.0, (n_map @ ctx.sun_h) * ctx.cos_el)
-            wall_rgb = np.asarray(b.facade_rgb) * ctx.facade_gain * (amb + (1.0 - amb) * cos_inc[:, None])
-            if b.glass:
-                wall_rgb = wall_rgb * (0.85 + 0.3 * ((b.id * 7 + np.arange(len(vis))) % 5) / 4.0)[:, None]
-            spacing = b.floor_m * mag / b.height_m
-            if ctx.detail and spacing >= 3.0:
-                lines = _wall_lines(b, verts, vn, vis, ln, v, spacing, wall_rgb * ctx.window_contrast)
+    vis = (n @ ctx.u < -1e-9 * ln) & (mag_b[vert_bld] * ONE >= 1.0)
+    wi = np.flatnonzero(vis)
+    depth = (verts[wi] + vn[wi]) @ ctx.u
+    wi = wi[np.lexsort((-depth, vert_bld[wi]))]
+    wb = vert_bld[wi]
+    quads_all = np.stack([fixed[wi], fixed_n[wi], fixed_n[wi] + dv_b[wb], fixed[wi] + dv_b[wb]], axis=1)
+    n_map = (n[wi] / ln[wi, None]) @ ctx.lin.T
+    n_map /= np.hypot(n_map[:, 0], n_map[:, 1])[:, None] + 1e-12
+    cos_inc = np.maximum(0.0, (n_map @ ctx.sun_h) * ctx.cos_el)
+    facade = np.array([b.facade_rgb for b in blds]).reshape(nb, 3)
+    rgb_all = facade[wb] * ctx.facade_gain * (amb + (1.0 - amb) * cos_inc[:, None])
+    w_lo = np.searchsorted(wb, np.arange(nb), "left")
+    w_hi = np.searchsorted(wb, np.arange(nb), "right")
+    glass = np.array([b.glass for b in blds])
+    if glass.any():
+        rank = np.arange(len(wi)) - w_lo[wb]
+        ids = np.array([b.id for b in blds])
+        tone = 0.85 + 0.3 * ((ids[wb] * 7 + rank) % 5) / 4.0
+        rgb_all = rgb_all * np.where(glass[wb], tone, 1.0)[:, None]
+    roof_fx = fixed + dv_b[vert_bld]
+    roof_rgb_all = np.array([b.roof_rgb for b in blds]).reshape(nb, 3)
+    roof_lit = roof_rgb_all * ctx.flat_light
 
-    # roof
-    roof_rgb = np.asarray(b.roof_rgb) * ctx.flat_light
-    roof_rings = [r + dv for r in rings_fx]
-    gable: List[Tuple[np.ndarray, np.ndarray]] = []
-    ridge = None
-    if b.roof_type == "gable" and b.gable_planes:
-        for quad, nd in b.gable_planes:
-            n_h = ctx.lin @ nd
-            n_h = n_h / (math.hypot(float(n_h[0]), float(n_h[1])) + 1e-12)
-            cos_i = (n_h[0] * ctx.sun3[0] + n_h[1] * ctx.sun3[1]) * ctx.sin_pitch + ctx.cos_pitch * ctx.sun3[
-                2
-            ]
-            rgb = np.asarray(b.roof_rgb) * (amb + (1.0 - amb) * max(0.0, float(cos_i)))
-            gable.append((np.rint((quad + v) * ONE - HALF).astype(np.int32), rgb))
-        if b.ridge_axis is not None:
-            ridge = np.rint((b.ridge_axis + v) * ONE - HALF).astype(np.int32)
+    out: List[BuildingDraw] = []
+    for k, b in enumerate(blds):
+        s0, s1 = int(bld_start[k]), int(bld_start[k] + bld_nv[k])
+        lens = [len(r) for r in b.rings]
+        cuts = np.cumsum(lens)[:-1]
+        f_b = fixed[s0:s1]
+        rings_fx = [f_b] if len(lens) == 1 else np.split(f_b, cuts)
+        roof_b = roof_fx[s0:s1]
+        roof_rings = [roof_b] if len(lens) == 1 else np.split(roof_b, cuts)
+        ds = ds_b[k]
+        hull = None
+        ends_b: List[np.ndarray] = []
+        squads = np.zeros((0, 4, 2), dtype=np.int32)
+        convex = b.shape in ("rect", "round") or (
+            b.shape == "custom" and len(lens) == 1 and _is_convex(b.rings[0])
+        )
+        if convex:
+            hull = cv2.convexHull(np.concatenate([f_b, f_b + ds])).reshape(-1, 2)
+        else:
+            fn_b = fixed_n[s0:s1]
+            ends_b = [r + ds for r in rings_fx]
+            squads = np.stack([f_b, fn_b, fn_b + ds, f_b + ds], axis=1)
+        a, z = int(w_lo[k]), int(w_hi[k])
+        walls = quads_all[a:z]
+        wall_rgb = rgb_all[a:z]
+        lines: List[Tuple[np.ndarray, Tuple[float, float, float]]] = []
+        v = offsets[k]
+        if ctx.detail and z > a:
+            spacing = b.floor_m * float(mag_b[k]) / b.height_m
+            if spacing >= 3.0:
+                lines = _wall_lines(b, verts, vn, wi[a:z], ln, v, spacing, wall_rgb * ctx.window_contrast)
+        roof_rgb = roof_lit[k]
+        gable: List[Tuple[np.ndarray, np.ndarray]] = []
+        ridge = None
+        if b.roof_type == "gable" and b.gable_planes:
+            for quad, nd in b.gable_planes:
+                n_h = ctx.lin @ nd
+                n_h = n_h / (math.hypot(float(n_h[0]), float(n_h[1])) + 1e-12)
+                cos_i = (
+                    n_h[0] * ctx.sun3[0] + n_h[1] * ctx.sun3[1]
+                ) * ctx.sin_pitch + ctx.cos_pitch * ctx.sun3[2]
+                rgb = roof_rgb_all[k] * (amb + (1.0 - amb) * max(0.0, float(cos_i)))
+                gable.append((np.rint((quad + v) * ONE - HALF).astype(np.int32), rgb))
+            if b.ridge_axis is not None:
+                ridge = np.rint((b.ridge_axis + v) * ONE - HALF).astype(np.int32)
+        clutter = _clutter(ctx, b, v, roof_rings[0], roof_rgb) if b.clutter else []
+        out.append(
+            BuildingDraw(
+                rings=rings_fx,
+                shadow_hull=hull,
+                shadow_rings_end=ends_b,
+                shadow_quads=squads,
+                walls=walls,
+                wall_rgb=wall_rgb,
+                lines=lines,
+                roof_rings=roof_rings,
+                roof_rgb=roof_rgb,
+                gable=gable,
+                ridge=ridge,
+                outline=ctx.detail and b.height_m > 8.0 and (b.id % 3) != 0 and not gable,
+                clutter=clutter,
+                clutter_shadow_rgb=roof_rgb_all[k] * amb,
+            )
+        )
+    return out
 
-    clutter = []
-    if b.clutter:
-        ext = (roof_rings[0].astype(np.float32) / ONE).reshape(-1, 1, 2)
-        for box in b.clutter:
-            base = np.rint((box.quad + v) * ONE - HALF).astype(np.int32)
-            tip = base + _fixed_vec(ctx.shadow_per_m * box.height_m)
-            sh = None
-            if all(
-                cv2.pointPolygonTest(ext, (float(p[0]) / ONE, float(p[1]) / ONE), False) >= 0 for p in tip
-            ):
-                sh = cv2.convexHull(np.concatenate([base, tip])).reshape(-1, 2)
-            top = base + _fixed_vec(ctx.per_m * box.height_m)
-            sides = cv2.convexHull(np.concatenate([base, top])).reshape(-1, 2)
-            clutter.append((sh, sides, top, roof_rgb * box.tone))
-    return BuildingDraw(
-        rings=rings_fx,
-        shadow_hull=hull,
-        shadow_rings_end=ends,
-        shadow_quads=quads,
-        walls=walls,
-        wall_rgb=wall_rgb,
-        lines=lines,
-        roof_rings=roof_rings,
-        roof_rgb=roof_rgb,
-        gable=gable,
-        ridge=ridge,
-        outline=ctx.detail and b.height_m > 8.0 and (b.id % 3) != 0 and not gable,
-        clutter=clutter,
-        clutter_shadow_rgb=np.asarray(b.roof_rgb) * amb,
-    )
+
+def _clutter(ctx: DrawContext, b, v: np.ndarray, roof_ring: np.ndarray, roof_rgb: np.ndarray) -> list:
+    ext = (roof_ring.astype(np.float32) / ONE).reshape(-1, 1, 2)
+    out = []
+    for box in b.clutter:
+        base = np.rint((box.quad + v) * ONE - HALF).astype(np.int32)
+        tip = base + _fixed_vec(ctx.shadow_per_m * box.height_m)
+        sh = None
+        if all(cv2.pointPolygonTest(ext, (float(p[0]) / ONE, float(p[1]) / ONE), False) >= 0 for p in tip):
+            sh = cv2.convexHull(np.concatenate([base, tip])).reshape(-1, 2)
+        top = base + _fixed_vec(ctx.per_m * box.height_m)
+        sides = cv2.convexHull(np.concatenate([base, top])).reshape(-1, 2)
+        out.append((sh, sides, top, roof_rgb * box.tone))
+    return out
 
 
 def _wall_lines(

@@ -23,7 +23,7 @@ from ..geometry import (
     map_vector_to_pixel,
     sensor_azimuth_from_offset_angle,
 )
-from .draw import BuildingDraw, DrawContext, draw_building, draw_shadow, prepare_building
+from .draw import BuildingDraw, DrawContext, draw_building, draw_shadow, prepare_building, prepare_buildings
 from .layout import Layout, generate_layout
 from .noise import fractal_noise
 from .spec import UINT16_MAX_VALUE, SceneSpec, max_height_m, utm_zone
@@ -131,6 +131,14 @@ class SceneModel:
         done = [i for i in self._draws if i >= 0 and self.influence[i, 3] < below_row]
         for i in done:
             del self._draws[i]
+
+    def prepare_draws(self, idx: np.ndarray) -> None:
+        """Prepare (in one vectorised batch) the draw lists of layout buildings ``idx`` not cached yet."""
+        todo = [int(i) for i in idx if int(i) not in self._draws]
+        if todo:
+            blds = [self.layout.buildings[i] for i in todo]
+            for i, bd in zip(todo, prepare_buildings(self, blds, self.offsets[todo])):
+                self._draws[i] = bd
 
     def draw_list(self, i: int) -> BuildingDraw:
         """The prepared draw list of layout building ``i`` (computed once, then cached)."""
@@ -416,6 +424,7 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
 
     # cast shadows on the ground (sky light only), from buildings and trees
     sel = _select(model, win)
+    model.prepare_draws(sel)
     draws = [model.draw_list(int(i)) for i in sel]
     off = np.array([cv_.c0 * _ONE, cv_.r0 * _ONE], dtype=np.int32)
     sh_vec = np.asarray(model.shadow_per_m)

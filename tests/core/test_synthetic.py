@@ -477,3 +477,35 @@ def test_window_renders_are_seamless_in_clean_mode():
 def test_custom_transform_used_for_map_polygons():
     s = render_scene(SceneSpec(size=64, seed=1, origin=(500000.0, 4000000.0), gsd_m=0.5))
     assert s.transform == Affine(0.5, 0, 500000.0, 0, -0.5, 4000000.0)
+
+
+def test_large_path_writes_four_files_and_cancels_cleanly(tmp_path, monkeypatch):
+    from mlsbrn_geo.errors import Cancelled
+    from mlsbrn_geo.progress import CancelToken
+    from mlsbrn_geo.synthetic import io as synth_io
+
+    monkeypatch.setattr(synth_io, "IN_MEMORY_MAX_PIXELS", 100 * 100)
+    calls = []
+    spec = SceneSpec(size=(256, 320), seed=3, style="midrise", gsd_m=0.5, off_nadir_deg=20.0)
+    paths = synth_io.write_scene_from_spec(
+        spec, tmp_path / "big", block=128, progress=lambda d, t, m: calls.append(d)
+    )
+    assert sorted(p.name for p in paths.values()) == [
+        "annotations.json",
+        "image.tif",
+        "preview.png",
+        "truth.gpkg",
+    ]
+    assert calls[-1] == 6  # 2 x 3 blocks
+    with rasterio.open(paths["image"]) as src:
+        assert (src.height, src.width) == (256, 320) and src.tags(ns=TAG_NAMESPACE)["style"] == "midrise"
+    n_ann = len(json.loads(paths["annotations"].read_text())["annotations"])
+    assert n_ann == len(render_scene(spec).buildings) > 0
+    token = CancelToken()
+
+    def cancel_after_first(done, total, msg):
+        token.cancel()
+
+    with pytest.raises(Cancelled):
+        render_large(spec, tmp_path / "c.tif", block=128, progress=cancel_after_first, cancel=token)
+    assert not (tmp_path / "c.tif").exists() and not list(tmp_path.glob(".c.tif*"))
