@@ -48,11 +48,40 @@ class LayoutBuilding:
 
 
 @dataclass
-class Tree:
-    xy: Tuple[float, float]
-    radius_px: float
-    height_m: float
-    rgb: Tuple[float, float, float]
+class Trees:
+    """Tree crowns: base position (scene px), crown radius (px), height (m), colour, as arrays."""
+
+    xy: np.ndarray  # [N, 2]
+    radius_px: np.ndarray  # [N]
+    height_m: np.ndarray  # [N]
+    rgb: np.ndarray  # [N, 3]
+
+    @classmethod
+    def concat(cls, parts: List[Trees]) -> Trees:
+        parts = [p for p in parts if len(p.xy)]
+        if not parts:
+            return cls(np.zeros((0, 2)), np.zeros(0), np.zeros(0), np.zeros((0, 3)))
+        return cls(
+            *(np.concatenate([getattr(p, f) for p in parts]) for f in ("xy", "radius_px", "height_m", "rgb"))
+        )
+
+    def subset(self, ok: np.ndarray) -> Trees:
+        return Trees(self.xy[ok], self.radius_px[ok], self.height_m[ok], self.rgb[ok])
+
+
+@dataclass
+class Cars:
+    """Cars as quads (scene px) and colours."""
+
+    quads: np.ndarray  # [N, 4, 2]
+    rgb: np.ndarray  # [N, 3]
+
+    @classmethod
+    def concat(cls, parts: List[Cars]) -> Cars:
+        parts = [p for p in parts if len(p.quads)]
+        if not parts:
+            return cls(np.zeros((0, 4, 2)), np.zeros((0, 3)))
+        return cls(np.concatenate([p.quads for p in parts]), np.concatenate([p.rgb for p in parts]))
 
 
 @dataclass
@@ -68,8 +97,8 @@ class Patch:
 class Layout:
     buildings: List[LayoutBuilding]
     patches: List[Patch]
-    trees: List[Tree]
-    cars: List[Patch]
+    trees: Trees
+    cars: Cars
     grid_angle_deg: float
 
 
@@ -335,7 +364,7 @@ def generate_layout(
         )
 
     patches: List[Patch] = []
-    cars: List[Patch] = []
+    cars: List[Cars] = []
     # streets (sidewalk first, asphalt on top), as long quads in the grid frame
     for positions, widths, vertical in ((xs, wx, True), (ys, wy, False)):
         for s, w in zip(positions, widths):
@@ -351,7 +380,7 @@ def generate_layout(
                 if touches(wq):
                     patches.append(Patch(wq, kind, rgb))
             if detail:
-                cars.extend(
+                cars.append(
                     _street_cars(
                         rng,
                         s,
@@ -361,12 +390,12 @@ def generate_layout(
                         px,
                         palette,
                         to_world,
-                        touches,
+                        low,
                     )
                 )
 
     buildings: List[LayoutBuilding] = []
-    trees: List[Tree] = []
+    trees: List[Trees] = []
     for i in range(len(xs) - 1):
         for j in range(len(ys) - 1):
             bx0 = xs[i] + wx[i] / 2 + sidewalk
@@ -388,12 +417,12 @@ def generate_layout(
             if r < p.park:
                 patches.append(Patch(block_w, "park", palette.park_rgb))
                 if detail:
-                    trees.extend(_scatter_trees(rng, (bx0, by0, bx1, by1), [], 1.2, px, palette, to_world))
+                    trees.append(_scatter_trees(rng, (bx0, by0, bx1, by1), [], 1.2, px, palette, to_world))
                 continue
             if r < p.park + p.parking:
                 patches.append(Patch(block_w, "parking", palette.road_rgb))
                 if detail:
-                    cars.extend(_parking_cars(rng, (bx0, by0, bx1, by1), px, palette, to_world))
+                    cars.append(_parking_cars(rng, (bx0, by0, bx1, by1), px, palette, to_world))
                 continue
             patches.append(
                 Patch(block_w, "yard", palette.yard_rgbs[int(rng.integers(len(palette.yard_rgbs)))])
@@ -415,11 +444,16 @@ def generate_layout(
                     lot_boxes.append(lbox)
                     buildings.append(bld)
             if detail and p.trees > 0:
-                trees.extend(
+                trees.append(
                     _scatter_trees(rng, (bx0, by0, bx1, by1), lot_boxes, p.trees, px, palette, to_world)
                 )
-    trees = [t for t in trees if touches(np.array([t.xy]), t.radius_px)]
-    return Layout(buildings=buildings, patches=patches, trees=trees, cars=cars, grid_angle_deg=grid_angle)
+    tr = Trees.concat(trees)
+    kx0, ky0, kx1, ky1 = low
+    x, y, r = tr.xy[:, 0], tr.xy[:, 1], tr.radius_px
+    tr = tr.subset((x + r >= kx0) & (x - r <= kx1) & (y + r >= ky0) & (y - r <= ky1))
+    return Layout(
+        buildings=buildings, patches=patches, trees=tr, cars=Cars.concat(cars), grid_angle_deg=grid_angle
+    )
 
 
 _SHAPE_CUM = {name: _cum(list(p.shapes.values())) for name, p in STYLE_PARAMS.items()}
@@ -538,71 +572,82 @@ def _scatter_trees(
     px: float,
     palette: Palette,
     to_world,
-) -> List[Tree]:
+) -> Trees:
     area_m2 = (block[2] - block[0]) * (block[3] - block[1]) / (px * px)
     n = int(rng.poisson(area_m2 / 100.0 * density * 0.25))
     if n == 0:
-        return []
+        return Trees.concat([])
     radius = rng.uniform(1.5, 5.0, n) * px
     xy = np.stack([rng.uniform(block[0], block[2], n), rng.uniform(block[1], block[3], n)], axis=1)
     ok = np.ones(n, dtype=bool)
-    for b in avoid:
-        ok &= ~(
-            (xy[:, 0] > b[0] - radius)
-            & (xy[:, 0] < b[2] + radius)
-            & (xy[:, 1] > b[1] - radius)
-            & (xy[:, 1] < b[3] + radius)
+    if avoid:
+        a = np.asarray(avoid)  # [B, 4] lot boxes of the buildings
+        r = radius[:, None]
+        inside = (
+            (xy[:, :1] > a[None, :, 0] - r)
+            & (xy[:, :1] < a[None, :, 2] + r)
+            & (xy[:, 1:] > a[None, :, 1] - r)
+            & (xy[:, 1:] < a[None, :, 3] + r)
         )
-    world = to_world(xy)
+        ok = ~inside.any(axis=1)
     heights = rng.uniform(4.0, 14.0, n)
     tones = rng.uniform(0.75, 1.25, n)
-    out = []
-    for k in np.flatnonzero(ok):
-        rgb = tuple(float(c) for c in np.clip(np.asarray(palette.tree_rgb) * tones[k], 0, 1))
-        out.append(Tree((float(world[k, 0]), float(world[k, 1])), float(radius[k]), float(heights[k]), rgb))
-    return out
+    rgb = np.clip(np.asarray(palette.tree_rgb)[None, :] * tones[:, None], 0.0, 1.0)
+    return Trees(to_world(xy)[ok], radius[ok], heights[ok], rgb[ok])
 
 
-def _car(
-    rng: np.random.Generator, x: float, y: float, along_x: bool, px: float, palette: Palette, to_world
-) -> Patch:
-    ln = rng.uniform(4.0, 5.2) * px / 2
-    wd = rng.uniform(1.7, 2.0) * px / 2
-    quad = (
-        _rect_quad(x - ln, y - wd, x + ln, y + wd) if along_x else _rect_quad(x - wd, y - ln, x + wd, y + ln)
+def _cars(
+    rng: np.random.Generator,
+    x: np.ndarray,
+    y: np.ndarray,
+    along_x: bool,
+    px: float,
+    palette: Palette,
+    to_world,
+) -> Cars:
+    n = len(x)
+    ln = rng.uniform(4.0, 5.2, n) * px / 2
+    wd = rng.uniform(1.7, 2.0, n) * px / 2
+    hx, hy = (ln, wd) if along_x else (wd, ln)
+    quads = np.stack(
+        [
+            np.stack([x - hx, y - hy], 1),
+            np.stack([x + hx, y - hy], 1),
+            np.stack([x + hx, y + hy], 1),
+            np.stack([x - hx, y + hy], 1),
+        ],
+        axis=1,
     )
-    rgb = palette.car_rgbs[int(rng.integers(len(palette.car_rgbs)))]
-    return Patch(to_world(quad), "car", rgb)
+    colours = np.asarray(palette.car_rgbs)[rng.integers(len(palette.car_rgbs), size=n)]
+    return Cars(to_world(quads.reshape(-1, 2)).reshape(n, 4, 2), colours)
 
 
-def _street_cars(rng, s, w, span, vertical, px, palette, to_world, touches) -> List[Patch]:
+def _street_cars(rng, s, w, span, vertical, px, palette, to_world, rect: Rect) -> Cars:
     n = int(rng.poisson((span[1] - span[0]) / (35.0 * px)))
-    out = []
-    for _ in range(n):
-        t = rng.uniform(*span)
-        lane = (w / 4) * (1 if rng.random() < 0.5 else -1)
-        c = (
-            _car(rng, s + lane, t, False, px, palette, to_world)
-            if vertical
-            else _car(rng, t, s + lane, True, px, palette, to_world)
-        )
-        if touches(c.quad):
-            out.append(c)
-    return out
+    t = rng.uniform(span[0], span[1], n)
+    lane = (w / 4) * np.where(rng.random(n) < 0.5, 1.0, -1.0)
+    cars = (
+        _cars(rng, s + lane, t, False, px, palette, to_world)
+        if vertical
+        else _cars(rng, t, s + lane, True, px, palette, to_world)
+    )
+    q = cars.quads
+    ok = (
+        (q[:, :, 0].max(1) >= rect[0])
+        & (q[:, :, 0].min(1) <= rect[2])
+        & (q[:, :, 1].max(1) >= rect[1])
+        & (q[:, :, 1].min(1) <= rect[3])
+    )
+    return Cars(q[ok], cars.rgb[ok])
 
 
-def _parking_cars(rng, block: Rect, px: float, palette: Palette, to_world) -> List[Patch]:
-    out = []
+def _parking_cars(rng, block: Rect, px: float, palette: Palette, to_world) -> Cars:
     fill = rng.uniform(0.3, 0.9)
-    y = block[1] + 3.5 * px
-    while y < block[3] - 3.5 * px:
-        x = block[0] + 2.0 * px
-        while x < block[2] - 2.0 * px:
-            if rng.random() < fill:
-                out.append(_car(rng, x, y, False, px, palette, to_world))
-            x += 2.6 * px
-        y += 7.0 * px
-    return out
+    ys = np.arange(block[1] + 3.5 * px, block[3] - 3.5 * px, 7.0 * px)
+    xs = np.arange(block[0] + 2.0 * px, block[2] - 2.0 * px, 2.6 * px)
+    gx, gy = np.meshgrid(xs, ys)
+    take = rng.random(gx.shape) < fill
+    return _cars(rng, gx[take], gy[take], False, px, palette, to_world)
 
 
 def style_stats(layout: Layout) -> Dict[str, int]:

@@ -419,8 +419,11 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     for p in model.layout.patches:
         cls = CLASS_ROAD if p.kind in ("road", "sidewalk", "parking") else CLASS_GROUND
         cv_.fill_fx([cv_.fx(p.quad)], np.asarray(p.rgb) * gl, cls, 0, convex=True)
-    for car in model.layout.cars:
-        cv_.fill_fx([cv_.fx(car.quad)], np.asarray(car.rgb) * gl, CLASS_CAR, 0, convex=True)
+    cars = model.layout.cars
+    if len(cars.quads):
+        cq = cv_.fx(cars.quads.reshape(-1, 2)).reshape(-1, 4, 2)
+        for q, rgb in zip(cq, cars.rgb * gl):
+            cv_.fill_fx([q], rgb, CLASS_CAR, 0, convex=True)
 
     # cast shadows on the ground (sky light only), from buildings and trees
     sel = _select(model, win)
@@ -432,17 +435,8 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     for bd in draws:
         draw_shadow(shadow, bd, off)
     trees = _trees_in(model, win)
-    for t in trees:
-        c = np.asarray(t.xy) + sh_vec * t.height_m * 0.6
-        cv2.circle(
-            shadow,
-            tuple(int(v) for v in cv_.fx(c)),
-            int(round(t.radius_px * _ONE)),
-            1.0,
-            -1,
-            cv2.LINE_8,
-            _SHIFT,
-        )
+    for c, r in zip(cv_.fx(trees.xy + sh_vec * trees.height_m[:, None] * 0.6), trees.radius_px):
+        cv2.circle(shadow, (int(c[0]), int(c[1])), int(round(r * _ONE)), 1.0, -1, cv2.LINE_8, _SHIFT)
     k = 1.0 - amb / gl  # darkening per band
     m = np.array([[-k[0], 1.0], [-k[1], 1.0], [-k[2], 1.0]], dtype=np.float32)
     cv2.multiply(cv_.img, cv2.transform(shadow[..., None], m), dst=cv_.img)
@@ -452,17 +446,20 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     # trees: crown displaced by its own parallax, a lit highlight toward the sun
     per_m = np.asarray(model.px_per_m_height)
     sun_px = -sh_vec / (np.hypot(*sh_vec) + 1e-12)
-    for t in trees:
-        c = np.asarray(t.xy) + per_m * t.height_m * 0.8
-        rgb = np.asarray(t.rgb) * gl
-        cc = tuple(int(v) for v in cv_.fx(c))
-        rr = int(round(t.radius_px * _ONE))
-        cv2.circle(cv_.img, cc, rr, tuple(float(v) for v in rgb * 0.8), -1, cv2.LINE_8, _SHIFT)
-        hi_c = tuple(int(v) for v in cv_.fx(c + sun_px * t.radius_px * 0.3))
-        cv2.circle(cv_.img, hi_c, int(rr * 0.6), tuple(float(v) for v in rgb * 1.15), -1, cv2.LINE_8, _SHIFT)
-        if buffers:
-            cv2.circle(cv_.cls, cc, rr, CLASS_TREE, -1, cv2.LINE_8, _SHIFT)
-            cv2.circle(cv_.ids, cc, rr, 0, -1, cv2.LINE_8, _SHIFT)
+    if len(trees.xy):
+        crown = trees.xy + per_m * trees.height_m[:, None] * 0.8
+        cc_all = cv_.fx(crown)
+        hi_all = cv_.fx(crown + sun_px * trees.radius_px[:, None] * 0.3)
+        rgbs = trees.rgb * gl
+        for cc, hc, r, rgb in zip(cc_all, hi_all, trees.radius_px, rgbs):
+            rr = int(round(r * _ONE))
+            cv2.circle(cv_.img, (int(cc[0]), int(cc[1])), rr, _c3(rgb * 0.8), -1, cv2.LINE_8, _SHIFT)
+            cv2.circle(
+                cv_.img, (int(hc[0]), int(hc[1])), int(rr * 0.6), _c3(rgb * 1.15), -1, cv2.LINE_8, _SHIFT
+            )
+            if buffers:
+                cv2.circle(cv_.cls, (int(cc[0]), int(cc[1])), rr, CLASS_TREE, -1, cv2.LINE_8, _SHIFT)
+                cv2.circle(cv_.ids, (int(cc[0]), int(cc[1])), rr, 0, -1, cv2.LINE_8, _SHIFT)
 
     # buildings, far from the sensor first
     for i, bd in zip(sel, draws):
@@ -536,13 +533,14 @@ def _select(model: SceneModel, win: Window) -> np.ndarray:
 
 
 def _trees_in(model: SceneModel, win: Window):
+    """The trees whose crown or shadow can reach ``win``."""
     r0, c0, h, w = win
-    per_m = np.asarray(model.px_per_m_height)
-    sh = np.asarray(model.shadow_per_m)
-    grow = max(np.hypot(*per_m), np.hypot(*sh))
-    out = []
-    for t in model.layout.trees:
-        reach = t.radius_px + t.height_m * grow + 2
-        if c0 - reach < t.xy[0] < c0 + w + reach and r0 - reach < t.xy[1] < r0 + h + reach:
-            out.append(t)
-    return out
+    t = model.layout.trees
+    grow = max(np.hypot(*model.px_per_m_height), np.hypot(*model.shadow_per_m))
+    reach = t.radius_px + t.height_m * grow + 2
+    x, y = t.xy[:, 0], t.xy[:, 1]
+    return t.subset((x > c0 - reach) & (x < c0 + w + reach) & (y > r0 - reach) & (y < r0 + h + reach))
+
+
+def _c3(rgb) -> Tuple[float, float, float]:
+    return (float(rgb[0]), float(rgb[1]), float(rgb[2]))
