@@ -91,18 +91,19 @@ def write_preview(
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..api import reconstruct
+    from ..api import load_model, reconstruct
     from ..evaluate import evaluate_files
     from .evaluate import _fmt
 
     image = sample_scene()
+    model = load_model(args.model)  # fails before anything is created when no model is available
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     gpkg, cj, png = out / "buildings.gpkg", out / "buildings.city.json", out / "preview.png"
     for p in (gpkg, cj, png):
         check_writable(p, args.overwrite)
     with TqdmProgress("tiles", unit="tile", disable=bool(args.quiet)) as bar:
-        res = reconstruct(image, args.model, progress=bar)
+        res = reconstruct(image, model, progress=bar)
     res.to_gpkg(gpkg, overwrite=args.overwrite)
     rep = res.to_cityjson(cj, overwrite=args.overwrite)
     write_preview(image, res, png, overwrite=args.overwrite)

@@ -125,6 +125,7 @@ def test_demo_runs_or_says_no_default_model(tmp_path, capsys):
     code, out, err = run(["demo", "-o", tmp_path / "demo", "--quiet"], capsys)
     if not DEFAULT_MODEL.is_file():
         assert code != 0 and "no default model" in err and "--model" in err
+        assert not (tmp_path / "demo").exists()
     else:
         assert code == 0, err
         for f in ("buildings.gpkg", "buildings.city.json", "preview.png"):
