@@ -5,6 +5,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 from mlsbrn_train.data.sample import BuildingSample, Sample
+from shapely.geometry import Polygon
 
 from mlsbrn_geo.geometry import ViewGeometry
 
@@ -119,9 +120,7 @@ def write_bonai(tmp_path, samples, name="ann.json", with_gsd=True, nan_height_fi
                     "building_height": h,
                     "iscrowd": 0,
                     "ignore_flag": 0,
-                    "area": float(
-                        abs(np.cross(roof - roof.mean(0), np.roll(roof, -1, 0) - roof.mean(0)).sum()) / 2
-                    ),
+                    "area": float(Polygon(roof).area),
                 }
             )
             aid += 1
