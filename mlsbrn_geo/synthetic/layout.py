@@ -9,6 +9,7 @@ footprint lies inside the lot minus a setback, so footprints never overlap by co
 from __future__ import annotations
 
 import bisect
+import math
 from dataclasses import dataclass, field
 from typing import Callable, Dict, List, Optional, Tuple
 
@@ -204,6 +205,47 @@ def _jitter_rgb(
     return tuple(min(0.97, max(0.03, base[c] * k + a * (r[c + 1] - 0.5))) for c in range(3))  # type: ignore[return-value]
 
 
+class FastUniform:
+    """Scalar draws (``random``, ``uniform``, ``integers``, ``normal``, ``poisson``) from buffered
+    uniforms of a numpy Generator: the same interface for scalars, far less call overhead."""
+
+    def __init__(self, rng: np.random.Generator, chunk: int = 512) -> None:
+        self._rng = rng
+        self._chunk = chunk
+        self._buf: List[float] = []
+        self._i = 0
+
+    def _next(self) -> float:
+        if self._i >= len(self._buf):
+            self._buf = self._rng.random(self._chunk).tolist()
+            self._i = 0
+        v = self._buf[self._i]
+        self._i += 1
+        return v
+
+    def random(self, n: Optional[int] = None):
+        if n is None:
+            return self._next()
+        return [self._next() for _ in range(n)]
+
+    def uniform(self, lo: float = 0.0, hi: float = 1.0) -> float:
+        return lo + (hi - lo) * self._next()
+
+    def integers(self, n: int) -> int:
+        return min(int(self._next() * n), n - 1)
+
+    def normal(self, mu: float = 0.0, sigma: float = 1.0) -> float:
+        u1 = max(self._next(), 1e-300)
+        return mu + sigma * math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * self._next())
+
+    def poisson(self, lam: float) -> int:
+        limit, k, prod = math.exp(-lam), 0, self._next()
+        while prod > limit and k < 1000:
+            k += 1
+            prod *= self._next()
+        return k
+
+
 def _pick(rng: np.random.Generator, cum: List[float]) -> int:
     """Index drawn with cumulative weights ``cum`` (last = 1); much faster than ``rng.choice``."""
     return min(bisect.bisect_right(cum, rng.random()), len(cum) - 1)
@@ -308,10 +350,10 @@ def _split(length: float, lot: Tuple[float, float], rng: np.random.Generator) ->
 
 
 def _height(rng: np.random.Generator, p: StyleParams) -> float:
-    h = p.height_median_m * float(np.exp(rng.normal(0.0, p.height_sigma)))
+    h = p.height_median_m * math.exp(float(rng.normal(0.0, p.height_sigma)))
     if rng.random() < 0.04:  # a few outliers: very low annexes or landmark towers
         h *= 0.4 if rng.random() < 0.5 else 2.0
-    return float(np.clip(h, p.height_m[0], p.height_m[1]))
+    return min(max(h, p.height_m[0]), p.height_m[1])
 
 
 def generate_layout(
@@ -341,8 +383,12 @@ def generate_layout(
     qx0, qy0 = q.min(axis=0)
     qx1, qy1 = q.max(axis=0)
 
+    fast = FastUniform(rng)  # scalar draws of the lots and buildings
+    rot_t = rot.T.copy()
+    centre = np.array([cx, cy])
+
     def to_world(pts: np.ndarray) -> np.ndarray:
-        return pts @ rot.T + (cx, cy)
+        return pts @ rot_t + centre
 
     base = STYLE_PARAMS["midrise" if style == "mixed" else style]
     palette = Palette.random(rng, style)
@@ -433,10 +479,10 @@ def generate_layout(
             for a in range(len(cut_x) - 1):
                 for b in range(len(cut_y) - 1):
                     lot = (cut_x[a], cut_y[b], cut_x[a + 1], cut_y[b + 1])
-                    if rng.random() > p.occupancy:
+                    if fast.random() > p.occupancy:
                         continue
                     made = _lot_building(
-                        rng, lot, p, bstyle, px, palette, rot, to_world, len(buildings), detail
+                        fast, lot, p, bstyle, px, palette, rot, to_world, len(buildings), detail
                     )
                     if made is None:
                         continue
@@ -460,7 +506,7 @@ _SHAPE_CUM = {name: _cum(list(p.shapes.values())) for name, p in STYLE_PARAMS.it
 
 
 def _lot_building(
-    rng: np.random.Generator,
+    rng: FastUniform,
     lot: Rect,
     p: StyleParams,
     style: str,
@@ -490,7 +536,8 @@ def _lot_building(
         w, d = d, w
     rings, parts = _shape_rings(kind, w, d, rng)
     r = _rot(beta)
-    rings = [ring @ r.T for ring in rings]
+    if beta != 0.0:
+        rings = [ring @ r.T for ring in rings]
     lo = rings[0].min(axis=0)
     hi = rings[0].max(axis=0)
     ext = hi - lo
@@ -504,7 +551,12 @@ def _lot_building(
     # position inside the lot (grid frame), then to scene px
     ox = lot[0] + setback - lo[0] + rng.uniform(0.0, max(0.0, lw - ext[0]))
     oy = lot[1] + setback - lo[1] + rng.uniform(0.0, max(0.0, lh - ext[1]))
-    world_rings = [to_world(ring + (ox, oy)) for ring in rings]
+    if len(rings) == 1:
+        world_rings = [to_world(rings[0] + (ox, oy))]
+    else:
+        world_rings = np.split(
+            to_world(np.concatenate(rings) + (ox, oy)), np.cumsum([len(q) for q in rings])[:-1]
+        )
     lbox = (ox + lo[0], oy + lo[1], ox + hi[0], oy + hi[1])
     height = _height(rng, p)
     if kind in ("U", "courtyard", "T", "L"):

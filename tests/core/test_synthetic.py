@@ -191,19 +191,16 @@ def test_facades_only_between_footprint_and_roof_on_sensor_side():
     assert len(far_px) > 20 and not (scene.class_map[far_px[:, 1], far_px[:, 0]] == CLASS_FACADE).any()
 
 
+def _clean(**kw) -> SceneSpec:
+    """A 320 px clean scene (no texture, noise or blur) for exact rendering checks."""
+    return SceneSpec(size=320, gsd_m=0.5, clean=True, **{"style": "midrise", **kw})
+
+
 def test_taller_building_nearer_sensor_hides_what_is_behind():
     # offset angle 0: roofs lean to +x, the sensor is toward -x. A tall tower at small x leans over
     # a low building at larger x, which is farther from the sensor.
-    spec = SceneSpec(
-        size=320,
-        seed=2,
-        style="midrise",
-        gsd_m=0.5,
-        off_nadir_deg=30.0,
-        offset_angle_deg=0.0,
-        sun_azimuth_deg=180.0,
-        sun_elevation_deg=60.0,
-        clean=True,
+    spec = _clean(
+        seed=2, off_nadir_deg=30.0, offset_angle_deg=0.0, sun_azimuth_deg=180.0, sun_elevation_deg=60.0
     )
     tower = box(60, 140, 100, 180)
     low = box(130, 130, 190, 190)
@@ -224,16 +221,7 @@ def test_taller_building_nearer_sensor_hides_what_is_behind():
 
 @pytest.mark.parametrize("sun_az", [45.0, 200.0])
 def test_shadows_fall_away_from_the_sun(sun_az):
-    spec = SceneSpec(
-        size=320,
-        seed=4,
-        style="suburb",
-        gsd_m=0.5,
-        off_nadir_deg=0.0,
-        sun_azimuth_deg=sun_az,
-        sun_elevation_deg=40.0,
-        clean=True,
-    )
+    spec = _clean(seed=4, style="suburb", off_nadir_deg=0.0, sun_azimuth_deg=sun_az, sun_elevation_deg=40.0)
     fp = box(140, 140, 180, 180)
     scene = render_scene(spec, buffers=True, footprints=[(fp, 20.0)])
     bare = render_scene(spec, footprints=[])
