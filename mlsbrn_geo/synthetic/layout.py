@@ -108,10 +108,9 @@ class Layout:
 # -------------------------------------------------------------------------------------------------
 
 
-def _shape_rings(
-    kind: str, w: float, d: float, rng: np.random.Generator
-) -> Tuple[List[np.ndarray], List[Rect]]:
-    """Rings (exterior first, holes after) and solid parts (axis-aligned rects) of a footprint shape."""
+def _shape_points(kind: str, w: float, d: float, rng) -> Tuple[List[List[Tuple[float, float]]], List[Rect]]:
+    """Rings (exterior first, holes after; lists of (x, y), centred) and solid parts (axis-aligned
+    rects) of a footprint shape of size ``w`` x ``d``."""
     if kind == "L":
         t1 = d * rng.uniform(0.35, 0.6)
         t2 = w * rng.uniform(0.35, 0.6)
@@ -148,20 +147,23 @@ def _shape_rings(
         parts = [(0, 0, w, t), (0, d - t, w, d), (0, t, t, d - t), (w - t, t, w, d - t)]
     elif kind == "round":
         n = (8, 12, 16, 24)[int(rng.integers(4))]
-        a = np.linspace(0, 2 * np.pi, n, endpoint=False) + rng.uniform(0, np.pi / n)
-        ext = list(zip(w / 2 + w / 2 * np.cos(a), d / 2 + d / 2 * np.sin(a)))
+        a0 = rng.uniform(0, math.pi / n)
+        ext = [
+            (
+                w / 2 + w / 2 * math.cos(a0 + 2 * math.pi * k / n),
+                d / 2 + d / 2 * math.sin(a0 + 2 * math.pi * k / n),
+            )
+            for k in range(n)
+        ]
         holes = []
         parts = [(w * 0.25, d * 0.25, w * 0.75, d * 0.75)]
     else:  # rect
         ext = [(0, 0), (w, 0), (w, d), (0, d)]
         holes = []
         parts = [(0, 0, w, d)]
-    off = np.array([w / 2, d / 2])
-    rings = [np.asarray(ext, dtype=np.float64) - off] + [
-        np.asarray(hh, dtype=np.float64) - off for hh in holes
-    ]
-    parts_c = [(p[0] - off[0], p[1] - off[1], p[2] - off[0], p[3] - off[1]) for p in parts]
-    return rings, parts_c
+    hw, hd = w / 2, d / 2
+    lists = [[(x - hw, y - hd) for x, y in ring] for ring in [ext, *holes]]
+    return lists, [(p[0] - hw, p[1] - hd, p[2] - hw, p[3] - hd) for p in parts]
 
 
 def _rot(deg: float) -> np.ndarray:
@@ -534,70 +536,111 @@ def _lot_building(
     if rng.random() < 0.5:
         beta += 90.0
         w, d = d, w
-    rings, parts = _shape_rings(kind, w, d, rng)
-    r = _rot(beta)
+    rings, parts = _shape_points(kind, w, d, rng)
+    # rotate in the lot frame (plain Python: the rings are short)
+    ca, sa = math.cos(math.radians(beta)), math.sin(math.radians(beta))
     if beta != 0.0:
-        rings = [ring @ r.T for ring in rings]
-    lo = rings[0].min(axis=0)
-    hi = rings[0].max(axis=0)
-    ext = hi - lo
-    scale = min(1.0, lw / ext[0], lh / ext[1])
+        rings = [[(ca * x - sa * y, sa * x + ca * y) for x, y in ring] for ring in rings]
+    xs = [q[0] for q in rings[0]]
+    ys = [q[1] for q in rings[0]]
+    lo_x, lo_y, hi_x, hi_y = min(xs), min(ys), max(xs), max(ys)
+    scale = min(1.0, lw / (hi_x - lo_x), lh / (hi_y - lo_y))
     if scale < 1.0:
-        rings = [ring * scale for ring in rings]
-        lo, hi, ext = lo * scale, hi * scale, ext * scale
+        rings = [[(x * scale, y * scale) for x, y in ring] for ring in rings]
+        lo_x, lo_y, hi_x, hi_y = lo_x * scale, lo_y * scale, hi_x * scale, hi_y * scale
         parts = [tuple(v * scale for v in pt) for pt in parts]
-    if min(ext) < 4:
+    if min(hi_x - lo_x, hi_y - lo_y) < 4:
         return None
-    # position inside the lot (grid frame), then to scene px
-    ox = lot[0] + setback - lo[0] + rng.uniform(0.0, max(0.0, lw - ext[0]))
-    oy = lot[1] + setback - lo[1] + rng.uniform(0.0, max(0.0, lh - ext[1]))
-    if len(rings) == 1:
-        world_rings = [to_world(rings[0] + (ox, oy))]
-    else:
-        world_rings = np.split(
-            to_world(np.concatenate(rings) + (ox, oy)), np.cumsum([len(q) for q in rings])[:-1]
-        )
-    lbox = (ox + lo[0], oy + lo[1], ox + hi[0], oy + hi[1])
+    # position inside the lot (grid frame)
+    ox = lot[0] + setback - lo_x + rng.uniform(0.0, max(0.0, lw - (hi_x - lo_x)))
+    oy = lot[1] + setback - lo_y + rng.uniform(0.0, max(0.0, lh - (hi_y - lo_y)))
+    lbox = (ox + lo_x, oy + lo_y, ox + hi_x, oy + hi_y)
+
+    def place(pts) -> List[Tuple[float, float]]:  # local (scaled) -> lot frame
+        return [(ca * x - sa * y + ox, sa * x + ca * y + oy) for x, y in pts]
+
     height = _height(rng, p)
     if kind in ("U", "courtyard", "T", "L"):
         height = min(height, max(p.height_m[0], 0.6 * p.height_m[1]))
     roof_type = "gable" if kind == "rect" and rng.random() < p.gable else "flat"
-    ridge = None
-    planes = None
+    extra: List[Tuple[float, float]] = []  # ridge (2) + plane quads (2 x 4) for gable roofs, in the lot frame
+    dirs: List[Tuple[float, float]] = []
     if roof_type == "gable":
-        # ridge along the long side of the rectangle, through its centre (local frame); two planes
-        a, c = w / 2, d / 2
+        a, c = w / 2 * scale, d / 2 * scale
         if w >= d:
-            rl = np.array([(-a, 0.0), (a, 0.0)])
-            halves = [
-                (np.array([(-a, -c), (a, -c), (a, 0.0), (-a, 0.0)]), (0.0, -1.0)),
-                (np.array([(-a, 0.0), (a, 0.0), (a, c), (-a, c)]), (0.0, 1.0)),
+            extra = [
+                (-a, 0.0),
+                (a, 0.0),
+                (-a, -c),
+                (a, -c),
+                (a, 0.0),
+                (-a, 0.0),
+                (-a, 0.0),
+                (a, 0.0),
+                (a, c),
+                (-a, c),
             ]
+            dirs = [(0.0, -1.0), (0.0, 1.0)]
         else:
-            rl = np.array([(0.0, -c), (0.0, c)])
-            halves = [
-                (np.array([(-a, -c), (0.0, -c), (0.0, c), (-a, c)]), (-1.0, 0.0)),
-                (np.array([(0.0, -c), (a, -c), (a, c), (0.0, c)]), (1.0, 0.0)),
+            extra = [
+                (0.0, -c),
+                (0.0, c),
+                (-a, -c),
+                (0.0, -c),
+                (0.0, c),
+                (-a, c),
+                (0.0, -c),
+                (a, -c),
+                (a, c),
+                (0.0, c),
             ]
-        ridge = to_world(rl * scale @ r.T + (ox, oy))
-        planes = [(to_world(q * scale @ r.T + (ox, oy)), rot @ (r @ np.asarray(n))) for q, n in halves]
+            dirs = [(-1.0, 0.0), (1.0, 0.0)]
     facade, glass = palette.facade(rng)
     roof_rgb = palette.roof(rng, style)
     if roof_type == "gable" and rng.random() < 0.7:
         roof_rgb = _jitter_rgb(rng, _ROOF_FAMILIES["tile" if rng.random() < 0.6 else "dark"][0], 0.05)
-    clutter: List[Box3D] = []
+    boxes: List[Tuple[float, float, float, float]] = []
+    box_props: List[Tuple[float, float]] = []
     if detail and roof_type == "flat":
         n_box = int(rng.poisson(min(12.0, 0.004 * w * d / (px * px) + 0.6)))
         for _ in range(n_box):
-            part = parts[int(rng.integers(len(parts)))]
+            part = parts[rng.integers(len(parts))]
             bw = rng.uniform(1.0, 4.0) * px
             bd = rng.uniform(1.0, 4.0) * px
             if min(bw, bd) < 2.0 or part[2] - part[0] < bw + 2 * px or part[3] - part[1] < bd + 2 * px:
                 continue  # too small to see, or no room
             x = rng.uniform(part[0] + px + bw / 2, part[2] - px - bw / 2)
             y = rng.uniform(part[1] + px + bd / 2, part[3] - px - bd / 2)
-            q = _rect_quad(x - bw / 2, y - bd / 2, x + bw / 2, y + bd / 2) @ r.T + (ox, oy)
-            clutter.append(Box3D(to_world(q), float(rng.uniform(0.8, 3.0)), float(rng.uniform(0.75, 1.3))))
+            boxes.append((x - bw / 2, y - bd / 2, x + bw / 2, y + bd / 2))
+            box_props.append((float(rng.uniform(0.8, 3.0)), float(rng.uniform(0.75, 1.3))))
+    floor_m = float(rng.uniform(2.9, 4.0))
+    # one transform to scene px for all points of the building
+    pts: List[Tuple[float, float]] = []  # the rings are rotated already: translate only
+    for ring in rings:
+        pts.extend((x + ox, y + oy) for x, y in ring)
+    local = list(extra)  # gable lines and rooftop boxes are in the unrotated local frame
+    for x0, y0, x1, y1 in boxes:
+        local.extend(((x0, y0), (x1, y0), (x1, y1), (x0, y1)))
+    pts.extend(place(local))
+    world = to_world(np.asarray(pts, dtype=np.float64))
+    k = 0
+    world_rings = []
+    for ring in rings:
+        world_rings.append(world[k : k + len(ring)])
+        k += len(ring)
+    ridge = planes = None
+    if extra:
+        ridge = world[k : k + 2]
+        lin = rot @ np.array([[ca, -sa], [sa, ca]])
+        planes = [
+            (world[k + 2 : k + 6], lin @ np.asarray(dirs[0])),
+            (world[k + 6 : k + 10], lin @ np.asarray(dirs[1])),
+        ]
+        k += 10
+    clutter = []
+    for hb, tone in box_props:
+        clutter.append(Box3D(world[k : k + 4], hb, tone))
+        k += 4
     bld = LayoutBuilding(
         id=next_id,
         rings=world_rings,
@@ -610,7 +653,7 @@ def _lot_building(
         roof_rgb=roof_rgb,
         facade_rgb=facade,
         clutter=clutter,
-        floor_m=float(rng.uniform(2.9, 4.0)),
+        floor_m=floor_m,
         glass=glass,
     )
     return bld, lbox

@@ -248,14 +248,18 @@ def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, flo
     hs = np.array([b.height_m for b in layout.buildings], dtype=np.float64)
     offsets = view.offset_px(hs).reshape(-1, 2)
     infl = np.zeros((len(hs), 4))
-    for i, b in enumerate(layout.buildings):
-        ext = b.rings[0]
-        lo = ext.min(axis=0)
-        hi = ext.max(axis=0)
-        sh = shadow_per_m * b.height_m
-        ends = np.array([[0.0, 0.0], offsets[i], sh])
-        infl[i, :2] = lo + ends.min(axis=0) - 1.0
-        infl[i, 2:] = hi + ends.max(axis=0) + 1.0
+    cent = np.zeros((len(hs), 2))
+    if len(hs):
+        lens = [len(b.rings[0]) for b in layout.buildings]
+        coords = np.concatenate([b.rings[0] for b in layout.buildings])
+        starts = np.concatenate([[0], np.cumsum(lens)[:-1]])
+        lo = np.minimum.reduceat(coords, starts, axis=0)
+        hi = np.maximum.reduceat(coords, starts, axis=0)
+        cent = np.add.reduceat(coords, starts, axis=0) / np.asarray(lens)[:, None]
+        sh = shadow_per_m[None, :] * hs[:, None]
+        zero = np.zeros_like(sh)
+        infl[:, :2] = lo + np.minimum(np.minimum(zero, offsets), sh) - 1.0
+        infl[:, 2:] = hi + np.maximum(np.maximum(zero, offsets), sh) + 1.0
     inside = (infl[:, 2] > 0) & (infl[:, 0] < w_img) & (infl[:, 3] > 0) & (infl[:, 1] < h_img)
     idx = np.flatnonzero(inside)
     layout.buildings = [layout.buildings[i] for i in idx]
@@ -264,11 +268,11 @@ def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, flo
     offsets = offsets[idx]
     infl = infl[idx]
     hs = hs[idx]
+    cent = cent[idx]
     # painter's order: a surface point nearer to the sensor sits at a smaller ground position along the
     # offset direction (roofs lean away from the sensor), so draw larger projections first.
     u = np.asarray(view.offset_unit)
     if len(layout.buildings):
-        cent = np.array([b.rings[0].mean(axis=0) for b in layout.buildings])
         key = cent @ u
         order = np.lexsort((np.arange(len(key)), -key))
     else:
