@@ -204,47 +204,58 @@ def _jitter_rgb(
     r = rng.random(4)
     k = 0.8 + 0.4 * r[0]
     a = amp * 0.6
-    return tuple(min(0.97, max(0.03, base[c] * k + a * (r[c + 1] - 0.5))) for c in range(3))  # type: ignore[return-value]
+    return (
+        min(0.97, max(0.03, base[0] * k + a * (r[1] - 0.5))),
+        min(0.97, max(0.03, base[1] * k + a * (r[2] - 0.5))),
+        min(0.97, max(0.03, base[2] * k + a * (r[3] - 0.5))),
+    )
 
 
 class FastUniform:
     """Scalar draws (``random``, ``uniform``, ``integers``, ``normal``, ``poisson``) from buffered
     uniforms of a numpy Generator: the same interface for scalars, far less call overhead."""
 
-    def __init__(self, rng: np.random.Generator, chunk: int = 512) -> None:
+    def __init__(self, rng: np.random.Generator, chunk: int = 1024) -> None:
         self._rng = rng
         self._chunk = chunk
         self._buf: List[float] = []
         self._i = 0
+        self._n = 0
 
-    def _next(self) -> float:
-        if self._i >= len(self._buf):
-            self._buf = self._rng.random(self._chunk).tolist()
-            self._i = 0
-        v = self._buf[self._i]
-        self._i += 1
-        return v
+    def _refill(self) -> None:
+        self._buf = self._rng.random(self._chunk).tolist()
+        self._i = 0
+        self._n = self._chunk
 
     def random(self, n: Optional[int] = None):
         if n is None:
-            return self._next()
-        return [self._next() for _ in range(n)]
+            if self._i >= self._n:
+                self._refill()
+            self._i += 1
+            return self._buf[self._i - 1]
+        if self._i + n > self._n:
+            self._refill()
+        self._i += n
+        return self._buf[self._i - n : self._i]
 
     def uniform(self, lo: float = 0.0, hi: float = 1.0) -> float:
-        return lo + (hi - lo) * self._next()
+        if self._i >= self._n:
+            self._refill()
+        self._i += 1
+        return lo + (hi - lo) * self._buf[self._i - 1]
 
     def integers(self, n: int) -> int:
-        return min(int(self._next() * n), n - 1)
+        return min(int(self.random() * n), n - 1)
 
     def normal(self, mu: float = 0.0, sigma: float = 1.0) -> float:
-        u1 = max(self._next(), 1e-300)
-        return mu + sigma * math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * self._next())
+        u1 = max(self.random(), 1e-300)
+        return mu + sigma * math.sqrt(-2.0 * math.log(u1)) * math.cos(2.0 * math.pi * self.random())
 
     def poisson(self, lam: float) -> int:
-        limit, k, prod = math.exp(-lam), 0, self._next()
+        limit, k, prod = math.exp(-lam), 0, self.random()
         while prod > limit and k < 1000:
             k += 1
-            prod *= self._next()
+            prod *= self.random()
         return k
 
 
@@ -386,6 +397,7 @@ def generate_layout(
     qx1, qy1 = q.max(axis=0)
 
     fast = FastUniform(rng)  # scalar draws of the lots and buildings
+    r00, r01, r10, r11 = (float(v) for v in rot.ravel())
     rot_t = rot.T.copy()
     centre = np.array([cx, cy])
 
@@ -478,10 +490,13 @@ def generate_layout(
             cut_x = _split(bx1 - bx0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + bx0
             cut_y = _split(by1 - by0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + by0
             lot_boxes: List[Rect] = []
+            reach = keep(p.height_m[1])
             for a in range(len(cut_x) - 1):
                 for b in range(len(cut_y) - 1):
                     lot = (cut_x[a], cut_y[b], cut_x[a + 1], cut_y[b + 1])
-                    if fast.random() > p.occupancy:
+                    if fast.random() > p.occupancy or not _rect_touches(
+                        lot, r00, r01, r10, r11, cx, cy, reach
+                    ):
                         continue
                     made = _lot_building(
                         fast, lot, p, bstyle, px, palette, rot, to_world, len(buildings), detail
@@ -505,6 +520,15 @@ def generate_layout(
 
 
 _SHAPE_CUM = {name: _cum(list(p.shapes.values())) for name, p in STYLE_PARAMS.items()}
+
+
+def _rect_touches(
+    r: Rect, r00: float, r01: float, r10: float, r11: float, cx: float, cy: float, k: Rect
+) -> bool:
+    """Whether grid-frame rectangle ``r`` (rotated by [[r00, r01], [r10, r11]] about (cx, cy)) meets ``k``."""
+    xs = [r00 * x + r01 * y + cx for x, y in ((r[0], r[1]), (r[2], r[1]), (r[2], r[3]), (r[0], r[3]))]
+    ys = [r10 * x + r11 * y + cy for x, y in ((r[0], r[1]), (r[2], r[1]), (r[2], r[3]), (r[0], r[3]))]
+    return max(xs) >= k[0] and min(xs) <= k[2] and max(ys) >= k[1] and min(ys) <= k[3]
 
 
 def _lot_building(
