@@ -270,14 +270,14 @@ def _c(rgb) -> Tuple[float, float, float]:
 
 
 def draw_shadow(mask: np.ndarray, bd: BuildingDraw, off: np.ndarray) -> None:
-    """Fill the building's cast shadow into ``mask`` (1.0); ``off`` is the window origin in fixed point."""
+    """Fill the building's cast shadow into the uint8 ``mask`` (255); ``off``: window origin in fixed point."""
     if bd.shadow_hull is not None:
-        cv2.fillConvexPoly(mask, bd.shadow_hull - off, 1.0, cv2.LINE_8, SHIFT)
+        cv2.fillConvexPoly(mask, bd.shadow_hull - off, 255, cv2.LINE_8, SHIFT)
         return
-    cv2.fillPoly(mask, [r - off for r in bd.rings], 1.0, cv2.LINE_8, shift=SHIFT)
-    cv2.fillPoly(mask, [r - off for r in bd.shadow_rings_end], 1.0, cv2.LINE_8, shift=SHIFT)
+    cv2.fillPoly(mask, [r - off for r in bd.rings], 255, cv2.LINE_8, shift=SHIFT)
+    cv2.fillPoly(mask, [r - off for r in bd.shadow_rings_end], 255, cv2.LINE_8, shift=SHIFT)
     for q in bd.shadow_quads - off:
-        cv2.fillConvexPoly(mask, q, 1.0, cv2.LINE_8, SHIFT)
+        cv2.fillConvexPoly(mask, q, 255, cv2.LINE_8, SHIFT)
 
 
 def draw_building(

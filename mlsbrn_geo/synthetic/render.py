@@ -47,7 +47,7 @@ class Look:
     haze_rgb: Tuple[float, float, float]
     gamma: float
     blur_sigma_px: float
-    noise_dn: float  # sensor noise std in 8-bit DN
+    noise_dn: float  # sensor noise std, in 1/255 of full scale (added before the gamma curve)
     texture_amp: float
     grain_amp: float
     grass_rgb: Tuple[float, float, float]
@@ -180,10 +180,7 @@ class SceneModel:
         """
         lin = np.asarray(linear, dtype=np.float32)
         lin = _apply_look_linear(lin, self.look, self.spec.bands)
-        return _encode(lin, self.look.gamma, self._dn_max())
-
-    def _dn_max(self) -> float:
-        return float(UINT16_MAX_VALUE if self.spec.dtype == "uint16" else 255)
+        return _quantise(lin, self.look.gamma, self.spec.dtype).astype(np.float64)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -435,15 +432,15 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     draws = [model.draw_list(int(i)) for i in sel]
     off = np.array([cv_.c0 * _ONE, cv_.r0 * _ONE], dtype=np.int32)
     sh_vec = np.asarray(model.shadow_per_m)
-    shadow = np.zeros((cv_.h, cv_.w), dtype=np.float32)
+    shadow = np.zeros((cv_.h, cv_.w), dtype=np.uint8)
     for bd in draws:
         draw_shadow(shadow, bd, off)
     trees = _trees_in(model, win)
     for c, r in zip(cv_.fx(trees.xy + sh_vec * trees.height_m[:, None] * 0.6), trees.radius_px):
-        cv2.circle(shadow, (int(c[0]), int(c[1])), int(round(r * _ONE)), 1.0, -1, cv2.LINE_8, _SHIFT)
-    k = 1.0 - amb / gl  # darkening per band
-    m = np.array([[-k[0], 1.0], [-k[1], 1.0], [-k[2], 1.0]], dtype=np.float32)
-    cv2.multiply(cv_.img, cv2.transform(shadow[..., None], m), dst=cv_.img)
+        cv2.circle(shadow, (int(c[0]), int(c[1])), int(round(r * _ONE)), 255, -1, cv2.LINE_8, _SHIFT)
+    gain = amb / gl  # shadowed ground keeps the sky light only
+    dark = cv2.multiply(cv_.img, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0))
+    cv2.copyTo(dark, shadow, cv_.img)
     if buffers:
         cv_.cls[shadow > 0] = CLASS_SHADOW
 
@@ -481,15 +478,12 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
         img = cv2.GaussianBlur(img, (0, 0), look.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
     img = img[pad : pad + h, pad : pad + w]
 
-    # sensor: exposure, colour cast, haze, bands, gamma, noise, quantisation
+    # sensor: exposure, colour cast, haze, bands, noise, gamma, quantisation
     img = _apply_look_linear(img, look, spec.bands)
-    dn_max = model._dn_max()
-    out = _encode(img, look.gamma, dn_max)
     if look.noise_dn > 0:
-        out += _pool_noise(out.shape, rng) * np.float32(look.noise_dn * dn_max / 255.0)
-    np.clip(out, 0, dn_max, out=out)
-    out += np.float32(0.5)
-    out = out.astype(np.uint16 if spec.dtype == "uint16" else np.uint8)
+        flat = img.reshape(img.shape[0], -1)
+        cv2.scaleAdd(_pool_noise(flat.shape, rng), look.noise_dn / 255.0, flat, dst=flat)
+    out = _quantise(img, look.gamma, spec.dtype)
     cls = ids = None
     if buffers:
         cls = cv_.cls[pad : pad + h, pad : pad + w].copy()
@@ -518,13 +512,22 @@ def _apply_look_linear(lin: np.ndarray, look: Look, bands: str) -> np.ndarray:
     return out.reshape(shape[:-1] + (out.shape[-1],))
 
 
-def _encode(lin: np.ndarray, gamma: float, dn_max: float) -> np.ndarray:
-    """Linear 0..1 -> display DN (float32) through a gamma curve (LUT on 4096 levels)."""
-    table = (np.linspace(0.0, 1.0, _LUT_SIZE, dtype=np.float64) ** (1.0 / gamma) * dn_max).astype(np.float32)
-    idx = lin * np.float32(_LUT_SIZE - 1)
+def _quantise(lin: np.ndarray, gamma: float, dtype: str) -> np.ndarray:
+    """Linear values ``[..., C]`` (about 0..1) -> display DN through a gamma curve, in ``dtype``.
+
+    uint8: rounded to 8 bits, then an 8-bit gamma table; uint16: 4096 linear levels, gamma, 0..2047.
+    """
+    shape = lin.shape
+    flat = np.ascontiguousarray(lin, dtype=np.float32).reshape(shape[0] if lin.ndim > 1 else 1, -1)
+    if dtype == "uint8":
+        table = np.round(np.linspace(0.0, 1.0, 256) ** (1.0 / gamma) * 255.0).astype(np.uint8)
+        q = cv2.convertScaleAbs(cv2.max(flat, 0.0), alpha=255.0)  # rounds and saturates
+        return cv2.LUT(q, table).reshape(shape)
+    table16 = np.round(np.linspace(0.0, 1.0, _LUT_SIZE) ** (1.0 / gamma) * UINT16_MAX_VALUE).astype(np.uint16)
+    idx = flat * np.float32(_LUT_SIZE - 1)
     idx += np.float32(0.5)
     np.clip(idx, 0, _LUT_SIZE - 1, out=idx)
-    return np.take(table, idx.astype(np.uint16))
+    return np.take(table16, idx.astype(np.uint16)).reshape(shape)
 
 
 def _select(model: SceneModel, win: Window) -> np.ndarray:
