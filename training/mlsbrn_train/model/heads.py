@@ -18,6 +18,16 @@ from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredic
 from .backbone import group_norm
 
 OFFSET_SCALE = 0.5  # encoding (dx / w, dy / h) / 0.5
+
+
+def _small_init(layer: nn.Linear, std: float = 0.001) -> nn.Linear:
+    """Regression outputs start near zero (as Fast R-CNN's box predictor): the large loss weights
+    (16, 32) then do not blast the head's hidden units dead in the first steps."""
+    nn.init.normal_(layer.weight, std=std)
+    nn.init.zeros_(layer.bias)
+    return layer
+
+
 HEIGHT_SCALE = 0.5  # encoding h / sqrt(w^2 + h^2) / 0.5
 
 
@@ -121,7 +131,7 @@ class OffsetHead(nn.Module):
             nn.Linear(fc, fc),
             nn.ReLU(inplace=True),
         )
-        self.out = nn.Linear(fc, 2)
+        self.out = _small_init(nn.Linear(fc, 2))
 
     def forward(self, x: Tensor) -> Tensor:
         preds = []
@@ -200,7 +210,7 @@ class HeightHead(nn.Module):
             nn.ReLU(inplace=True),
             nn.Linear(fc, fc),
             nn.ReLU(inplace=True),
-            nn.Linear(fc, 1),
+            _small_init(nn.Linear(fc, 1)),
         )
 
     def forward(self, x: Tensor) -> Tensor:
