@@ -11,6 +11,8 @@ import pytest
 import rasterio
 import shapely
 from affine import Affine
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from shapely.affinity import translate
 from shapely.geometry import Polygon, box
 from shapely.strtree import STRtree
@@ -497,3 +499,25 @@ def test_large_path_writes_four_files_and_cancels_cleanly(tmp_path, monkeypatch)
     with pytest.raises(Cancelled):
         render_large(spec, tmp_path / "c.tif", block=128, progress=cancel_after_first, cancel=token)
     assert not (tmp_path / "c.tif").exists() and not list(tmp_path.glob(".c.tif*"))
+
+
+@settings(max_examples=25, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    style=st.sampled_from(STYLES),
+    gsd=st.floats(0.3, 1.0),
+    off=st.floats(0.0, 45.0),
+    angle=st.floats(0.0, 360.0, exclude_max=True),
+)
+def test_labels_exact_for_any_view(seed, style, gsd, off, angle):
+    s = render_scene(
+        SceneSpec(size=160, seed=seed, style=style, gsd_m=gsd, off_nadir_deg=off, offset_angle_deg=angle)
+    )
+    t = math.tan(math.radians(off)) / gsd
+    for b in s.buildings:
+        v = np.asarray(b.offset_px)
+        assert np.abs(_ext(b.roof) - _ext(b.footprint) - v).max() < 0.01
+        assert abs(np.hypot(*v) - b.height_m * t) < 0.01
+        if np.hypot(*v) > 1e-6:
+            assert float(angle_diff_deg(offset_angle_deg(v), angle)) < 1e-6
+        assert b.footprint.is_valid
