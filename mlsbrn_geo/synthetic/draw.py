@@ -269,6 +269,21 @@ def _c(rgb) -> Tuple[float, float, float]:
     return (float(rgb[0]), float(rgb[1]), float(rgb[2]))
 
 
+def fill_swept(mask: np.ndarray, bd: BuildingDraw, ds: np.ndarray, off: np.ndarray) -> None:
+    """Fill (255) the building's footprint swept by the fixed-point vector ``ds``, shifted by ``-off``."""
+    if bd.shadow_hull is not None:
+        f = bd.rings[0] - off
+        cv2.fillConvexPoly(mask, cv2.convexHull(np.concatenate([f, f + ds])), 255, cv2.LINE_8, SHIFT)
+        return
+    rings = [r - off for r in bd.rings]
+    cv2.fillPoly(mask, rings, 255, cv2.LINE_8, shift=SHIFT)
+    cv2.fillPoly(mask, [r + ds for r in rings], 255, cv2.LINE_8, shift=SHIFT)
+    for r in rings:
+        rn = np.roll(r, -1, axis=0)
+        for q in np.stack([r, rn, rn + ds, r + ds], axis=1):
+            cv2.fillConvexPoly(mask, q, 255, cv2.LINE_8, SHIFT)
+
+
 def draw_shadow(mask: np.ndarray, bd: BuildingDraw, off: np.ndarray) -> None:
     """Fill the building's cast shadow into the uint8 ``mask`` (255); ``off``: window origin in fixed point."""
     if bd.shadow_hull is not None:
@@ -284,9 +299,10 @@ def draw_building(
     canvas, bd: BuildingDraw, bid: int, off: np.ndarray, class_facade: int, class_roof: int
 ) -> None:
     """Draw walls (far to near), the roof and rooftop clutter of one building."""
-    img, cls, ids = canvas.img, canvas.cls, canvas.ids
+    img, cls, ids, roof_ids = canvas.img, canvas.cls, canvas.ids, canvas.roof_ids
     for q, rgb in zip(bd.walls - off, bd.wall_rgb):
         cv2.fillConvexPoly(img, q, _c(rgb), cv2.LINE_8, SHIFT)
+        cv2.fillConvexPoly(roof_ids, q, 0, cv2.LINE_8, SHIFT)
         if cls is not None:
             cv2.fillConvexPoly(cls, q, class_facade, cv2.LINE_8, SHIFT)
             cv2.fillConvexPoly(ids, q, int(bid), cv2.LINE_8, SHIFT)
@@ -296,6 +312,7 @@ def draw_building(
         for quad, rgb in bd.gable:
             q = quad - off
             cv2.fillConvexPoly(img, q, _c(rgb), cv2.LINE_8, SHIFT)
+            cv2.fillConvexPoly(roof_ids, q, int(bid), cv2.LINE_8, SHIFT)
             if cls is not None:
                 cv2.fillConvexPoly(cls, q, class_roof, cv2.LINE_8, SHIFT)
                 cv2.fillConvexPoly(ids, q, int(bid), cv2.LINE_8, SHIFT)
@@ -304,6 +321,7 @@ def draw_building(
     else:
         rr = [r - off for r in bd.roof_rings]
         cv2.fillPoly(img, rr, _c(bd.roof_rgb), cv2.LINE_8, shift=SHIFT)
+        cv2.fillPoly(roof_ids, rr, int(bid), cv2.LINE_8, shift=SHIFT)
         if cls is not None:
             cv2.fillPoly(cls, rr, class_roof, cv2.LINE_8, shift=SHIFT)
             cv2.fillPoly(ids, rr, int(bid), cv2.LINE_8, shift=SHIFT)

@@ -23,7 +23,15 @@ from ..geometry import (
     map_vector_to_pixel,
     sensor_azimuth_from_offset_angle,
 )
-from .draw import BuildingDraw, DrawContext, draw_building, draw_shadow, prepare_building, prepare_buildings
+from .draw import (
+    BuildingDraw,
+    DrawContext,
+    draw_building,
+    draw_shadow,
+    fill_swept,
+    prepare_building,
+    prepare_buildings,
+)
 from .layout import Layout, generate_layout
 from .noise import fractal_noise
 from .spec import UINT16_MAX_VALUE, SceneSpec, max_height_m, utm_zone
@@ -113,7 +121,8 @@ class SceneModel:
     px_per_m_height: Tuple[float, float]  # offset (dx, dy) px per metre of height
     shadow_per_m: Tuple[float, float]  # shadow (dx, dy) px per metre of height
     offsets: np.ndarray  # [N, 2] offsets px (per layout building)
-    influence: np.ndarray  # [N, 4] x0 y0 x1 y1 of footprint + roof + shadow, px
+    influence: np.ndarray  # [N, 4] x0 y0 x1 y1 the building can affect (footprint, roof, shadows), px
+    footprint_box: np.ndarray  # [N, 4] x0 y0 x1 y1 of the footprint, px
     order: np.ndarray  # painter's order (far from the sensor first)
     seed_key: int
     _draws: Dict[int, BuildingDraw] = field(default_factory=dict, repr=False)
@@ -223,12 +232,11 @@ def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, flo
     shadow_per_m = map_vector_to_pixel(shadow_map, transform)
 
     # layout region: the image grown on the sides from which leaning roofs and shadows reach into it
-    reach_per_m = np.array([[0.0, 0.0], per_m, shadow_per_m])
-
     def keep(height_m: float) -> Tuple[float, float, float, float]:
-        reach = reach_per_m * height_m
-        lo = np.maximum(0.0, reach.max(axis=0)) + 8.0
-        hi = np.maximum(0.0, -reach.min(axis=0)) + 8.0
+        # lean and shadow add up for shadows cast on lower roofs
+        lean, shade = per_m * height_m, shadow_per_m * height_m
+        lo = np.maximum(0.0, lean) + np.maximum(0.0, shade) + 8.0
+        hi = np.maximum(0.0, -lean) + np.maximum(0.0, -shade) + 8.0
         return (-lo[0], -lo[1], w_img + hi[0], h_img + hi[1])
 
     # heights are clipped to the style's maximum, so nothing taller can lean or cast into the image
@@ -245,6 +253,7 @@ def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, flo
     hs = np.array([b.height_m for b in layout.buildings], dtype=np.float64)
     offsets = view.offset_px(hs).reshape(-1, 2)
     infl = np.zeros((len(hs), 4))
+    fbox = np.zeros((len(hs), 4))
     cent = np.zeros((len(hs), 2))
     if len(hs):
         lens = [len(b.rings[0]) for b in layout.buildings]
@@ -255,8 +264,10 @@ def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, flo
         cent = np.add.reduceat(coords, starts, axis=0) / np.asarray(lens)[:, None]
         sh = shadow_per_m[None, :] * hs[:, None]
         zero = np.zeros_like(sh)
-        infl[:, :2] = lo + np.minimum(np.minimum(zero, offsets), sh) - 1.0
-        infl[:, 2:] = hi + np.maximum(np.maximum(zero, offsets), sh) + 1.0
+        # footprint + roof + ground shadow, and the shadow it casts on lower roofs (shadow + their lean)
+        infl[:, :2] = lo + np.minimum(zero, offsets) + np.minimum(zero, sh) - 1.0
+        infl[:, 2:] = hi + np.maximum(zero, offsets) + np.maximum(zero, sh) + 1.0
+        fbox = np.concatenate([lo, hi], axis=1)
     inside = (infl[:, 2] > 0) & (infl[:, 0] < w_img) & (infl[:, 3] > 0) & (infl[:, 1] < h_img)
     idx = np.flatnonzero(inside)
     layout.buildings = [layout.buildings[i] for i in idx]
@@ -266,6 +277,7 @@ def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, flo
     infl = infl[idx]
     hs = hs[idx]
     cent = cent[idx]
+    fbox = fbox[idx]
     # painter's order: a surface point nearer to the sensor sits at a smaller ground position along the
     # offset direction (roofs lean away from the sensor), so draw larger projections first.
     u = np.asarray(view.offset_unit)
@@ -288,6 +300,7 @@ def build_model(spec: SceneSpec, footprints: Optional[Sequence[Tuple[object, flo
         shadow_per_m=(float(shadow_per_m[0]), float(shadow_per_m[1])),
         offsets=offsets,
         influence=infl,
+        footprint_box=fbox,
         order=order,
         seed_key=int(ss.generate_state(1, dtype=np.uint32)[0]),
     )
@@ -356,6 +369,7 @@ class _Canvas:
         self.img = np.zeros((h, w, 3), dtype=np.float32)
         self.cls = np.zeros((h, w), dtype=np.uint8) if buffers else None
         self.ids = np.zeros((h, w), dtype=np.int32) if buffers else None
+        self.roof_ids = np.zeros((h, w), dtype=np.int32)  # building id of each visible roof pixel
         self.origin = np.array([c0 + 0.5, r0 + 0.5])
 
     def fx(self, pts: np.ndarray) -> np.ndarray:
@@ -462,9 +476,10 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
                 cv2.circle(cv_.cls, (int(cc[0]), int(cc[1])), rr, CLASS_TREE, -1, cv2.LINE_8, _SHIFT)
                 cv2.circle(cv_.ids, (int(cc[0]), int(cc[1])), rr, 0, -1, cv2.LINE_8, _SHIFT)
 
-    # buildings, far from the sensor first
+    # buildings, far from the sensor first, then the shadows taller buildings cast on lower roofs
     for i, bd in zip(sel, draws):
         draw_building(cv_, bd, model.layout.buildings[i].id, off, CLASS_FACADE, CLASS_ROOF)
+    _roof_shadows(cv_, model, sel, off, gain)
 
     # surface texture and grain (one multiplicative field), optics blur
     img = cv_.img
@@ -528,6 +543,72 @@ def _quantise(lin: np.ndarray, gamma: float, dtype: str) -> np.ndarray:
     idx += np.float32(0.5)
     np.clip(idx, 0, _LUT_SIZE - 1, out=idx)
     return np.take(table16, idx.astype(np.uint16)).reshape(shape)
+
+
+def _roof_shadows(
+    cv_: _Canvas, model: SceneModel, sel: np.ndarray, off: np.ndarray, gain: np.ndarray
+) -> None:
+    """Darken the visible roof pixels of each building that taller neighbours shade.
+
+    At the level of a roof of height ``h_r`` the shadow of a building of height ``h_b > h_r`` is its
+    footprint swept by ``(h_b - h_r)`` times the shadow vector per metre; in the image that level is
+    displaced by the roof's offset (so the test whether it meets the roof is done on footprints).
+    """
+    if len(sel) < 2:
+        return
+    import shapely
+
+    blds = model.layout.buildings
+    hs = np.array([blds[i].height_m for i in sel])
+    fb = model.footprint_box[sel]
+    s = np.asarray(model.shadow_per_m)
+    full = s[None, :] * hs[:, None]
+    sb = np.concatenate([fb[:, :2] + np.minimum(0.0, full), fb[:, 2:] + np.maximum(0.0, full)], axis=1)
+    tree = shapely.STRtree(shapely.box(sb[:, 0], sb[:, 1], sb[:, 2], sb[:, 3]))
+    roofs_k, casters = tree.query(shapely.box(fb[:, 0], fb[:, 1], fb[:, 2], fb[:, 3]), predicate="intersects")
+    dz = hs[casters] - hs[roofs_k]
+    keep = dz > 0.5
+    roofs_k, casters, dz = roofs_k[keep], casters[keep], dz[keep]
+    if not len(roofs_k):
+        return
+    # exact box test at the roof level
+    sv = s[None, :] * dz[:, None]
+    lo = fb[casters, :2] + np.minimum(0.0, sv)
+    hi = fb[casters, 2:] + np.maximum(0.0, sv)
+    ok = (
+        (hi[:, 0] > fb[roofs_k, 0])
+        & (lo[:, 0] < fb[roofs_k, 2])
+        & (hi[:, 1] > fb[roofs_k, 1])
+        & (lo[:, 1] < fb[roofs_k, 3])
+    )
+    roofs_k, casters, dz = roofs_k[ok], casters[ok], dz[ok]
+    if not len(roofs_k):
+        return
+    order = np.argsort(roofs_k, kind="stable")
+    roofs_k, casters, dz = roofs_k[order], casters[order], dz[order]
+    v = model.offsets[sel]
+    g = (float(gain[0]), float(gain[1]), float(gain[2]), 0.0)
+    starts = np.flatnonzero(np.r_[True, roofs_k[1:] != roofs_k[:-1]])
+    ends = np.r_[starts[1:], len(roofs_k)]
+    for a, z in zip(starts, ends):
+        k = int(roofs_k[a])
+        rx0, ry0 = fb[k, 0] + v[k, 0] - cv_.c0, fb[k, 1] + v[k, 1] - cv_.r0
+        rx1, ry1 = fb[k, 2] + v[k, 0] - cv_.c0, fb[k, 3] + v[k, 1] - cv_.r0
+        c0, r0 = max(0, int(math.floor(rx0))), max(0, int(math.floor(ry0)))
+        c1, r1 = min(cv_.w, int(math.ceil(rx1)) + 1), min(cv_.h, int(math.ceil(ry1)) + 1)
+        if c1 <= c0 or r1 <= r0:
+            continue
+        mask = np.zeros((r1 - r0, c1 - c0), dtype=np.uint8)
+        local_off = (
+            off + np.array([c0 * _ONE, r0 * _ONE], dtype=np.int32) - np.round(v[k] * _ONE).astype(np.int32)
+        )
+        for j, d in zip(casters[a:z], dz[a:z]):
+            ds = np.round(s * d * _ONE).astype(np.int32)
+            fill_swept(mask, model.draw_list(int(sel[j])), ds, local_off)
+        mask &= (cv_.roof_ids[r0:r1, c0:c1] == blds[sel[k]].id).view(np.uint8) * np.uint8(255)
+        if mask.any():
+            patch = cv_.img[r0:r1, c0:c1]
+            cv2.copyTo(cv2.multiply(patch, g), mask, patch)
 
 
 def _select(model: SceneModel, win: Window) -> np.ndarray:

@@ -105,17 +105,21 @@ def test_heights_follow_style():
     assert {"rect", "L", "round"} <= shapes and shapes & {"U", "courtyard", "T"}
 
 
-def _swept(b) -> Polygon:
-    """The image area of the building prism (footprint swept along its offset)."""
-    parts = [b.footprint, b.roof]
-    dx, dy = b.offset_px
-    for ring in [b.footprint.exterior, *b.footprint.interiors]:
+def _swept_by(poly: Polygon, vec) -> Polygon:
+    """``poly`` swept along ``vec``: itself, its translate and the quads its edges sweep."""
+    parts = [poly, translate(poly, *vec)]
+    for ring in [poly.exterior, *poly.interiors]:
         c = np.asarray(ring.coords)
         for a, e in zip(c[:-1], c[1:]):
-            q = Polygon([a, e, e + (dx, dy), a + (dx, dy)])
+            q = Polygon([a, e, e + vec, a + vec])
             if q.area > 1e-9:
                 parts.append(q)
     return shapely.union_all(parts)
+
+
+def _swept(b) -> Polygon:
+    """The image area of the building prism (footprint swept along its offset)."""
+    return _swept_by(b.footprint, np.asarray(b.offset_px))
 
 
 def _pixel_centres(poly, h, w):
@@ -135,10 +139,22 @@ def _unoccluded(scene, model):
     rank = {bid: k for k, bid in enumerate(order)}
     by_id = {b.id: b for b in scene.buildings}
     swept = {b.id: _swept(b) for b in scene.buildings}
+    el = math.radians(scene.sun_elevation_deg)
+    bearing = math.radians(scene.sun_azimuth_deg + 180.0)
+    per_m = map_vector_to_pixel([math.sin(bearing), math.cos(bearing)], scene.transform) / math.tan(el)
     out = []
     for b in scene.buildings:
         later = [swept[o] for o in by_id if rank[o] > rank[b.id]]
-        if not any(s.intersects(b.roof) for s in later):
+        if any(s.intersects(b.roof) for s in later):
+            continue
+        # taller buildings shade lower roofs: their footprint swept by the shadow above the roof level
+        shaded = False
+        for o in scene.buildings:
+            if o.height_m > b.height_m + 0.5:
+                ds = per_m * (o.height_m - b.height_m)
+                shade = _swept_by(o.footprint, ds)
+                shaded |= translate(shade, *b.offset_px).intersects(b.roof)
+        if not shaded:
             out.append(b)
     return out
 
@@ -239,6 +255,20 @@ def test_shadows_fall_away_from_the_sun(sun_az):
     lit = bare.image[ys, xs].astype(float).mean()
     dark = scene.image[ys, xs].astype(float).mean()
     assert dark < 0.8 * lit
+
+
+def test_taller_building_shades_a_lower_roof():
+    # sun in the west (azimuth 270): shadows point east (+x). The low building east of the tower is
+    # shaded on the rows the tower covers, lit on the others; it stays "roof" in the class buffer.
+    spec = _clean(seed=6, off_nadir_deg=0.0, sun_azimuth_deg=270.0, sun_elevation_deg=45.0)
+    tower, low = box(100, 140, 140, 180), box(150, 120, 210, 200)
+    scene = render_scene(spec, buffers=True, footprints=[(tower, 60.0), (low, 6.0)])
+    img = scene.image.astype(float).mean(axis=2)
+    shaded = img[145:175, 155:205]
+    lit = np.concatenate([img[123:137, 155:205], img[183:197, 155:205]])
+    assert shaded.mean() < 0.8 * lit.mean()
+    assert (scene.class_map[145:175, 155:205] == CLASS_ROOF).all()
+    assert np.ptp(shaded) <= 1 and np.ptp(lit) <= 1  # clean mode: flat colours
 
 
 def test_deterministic_and_seed_dependent():
