@@ -19,6 +19,8 @@ import shapely
 from affine import Affine
 from shapely.geometry import Polygon
 
+#: Most holes kept per polygon (largest first).
+MAX_HOLES = 16
 #: Grid cells per tile pixel used when tracing masks.
 TRACE_UPSAMPLE = 4
 
@@ -41,13 +43,14 @@ def mask_to_polygon(
     binary = (grid >= threshold).astype(np.uint8)
     if not binary.any():
         return None
+    sx, sy = bw / nw, bh / nh
+    binary = _clean(binary, min_hole_px / (sx * sy))
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if not contours:
         return None
     hier = hierarchy[0]
     outers = [i for i in range(len(contours)) if hier[i][3] < 0]
     best = max(outers, key=lambda i: cv2.contourArea(contours[i]) + len(contours[i]) * 1e-3)
-    sx, sy = bw / nw, bh / nh
 
     def ring(c: np.ndarray) -> np.ndarray:
         # contour through cell centres (grid units) -> tile pixels
@@ -55,12 +58,19 @@ def mask_to_polygon(
         return np.column_stack([x1 + xy[:, 0] * sx, y1 + xy[:, 1] * sy])
 
     shell = ring(contours[best])
-    holes = []
+    # Holes of the kept part, largest first; specks (below min_hole_px once traced) are skipped early,
+    # and at most MAX_HOLES are kept, so that noisy masks stay cheap.
+    cands = []
     child = hier[best][2]
     while child >= 0:
-        if len(contours[child]) >= 3:
-            holes.append(ring(contours[child]))
+        c = contours[child]
+        if len(c) >= 3:
+            a = cv2.contourArea(c) * sx * sy
+            if a >= min_hole_px:
+                cands.append((a, child))
         child = hier[child][0]
+    cands.sort(reverse=True)
+    holes = [ring(contours[i]) for _, i in cands[:MAX_HOLES]]
     # The traced rings run through the centres of the boundary cells: grow by half a cell (mitred) to the
     # cell edges; one-cell-thin parts trace as lines or points, which the buffer restores as well.
     half = 0.5 * min(sx, sy)
@@ -73,12 +83,16 @@ def mask_to_polygon(
     else:
         base = shapely.Point(shell[0])
     best = base.buffer(half, join_style="mitre", mitre_limit=2.0)
-    for h in holes:
-        if len(h) < 3:
-            continue
-        inner = Polygon(h).buffer(0).buffer(-half, join_style="mitre", mitre_limit=2.0)
-        if not inner.is_empty and inner.area >= min_hole_px:
-            best = best.difference(inner)
+    if holes:
+        inner = shapely.buffer(
+            shapely.buffer(np.asarray([Polygon(h) for h in holes], dtype=object), 0),
+            -half,
+            join_style="mitre",
+            mitre_limit=2.0,
+        )
+        inner = inner[~shapely.is_empty(inner) & (shapely.area(inner) >= min_hole_px)]
+        if inner.size:
+            best = best.difference(shapely.union_all(inner))
     if best.geom_type == "MultiPolygon":
         best = max(best.geoms, key=lambda g: g.area)
     if best.is_empty or best.geom_type != "Polygon":
@@ -94,6 +108,34 @@ def mask_to_polygon(
     if poly.is_empty or poly.geom_type != "Polygon":
         return None
     return poly
+
+
+def _clean(binary: np.ndarray, min_hole_cells: float) -> np.ndarray:
+    """Keep the largest 4-connected part and fill its holes smaller than ``min_hole_cells``.
+
+    Done on the raster (OpenCV connected components), so that speckled masks trace as one ring with a
+    few real holes instead of thousands of specks.
+    """
+    n, labels, stats, _ = cv2.connectedComponentsWithStats(binary, connectivity=4)
+    if n <= 1:
+        return binary
+    keep = 1 + int(np.argmax(stats[1:, cv2.CC_STAT_AREA]))
+    part = (labels == keep).astype(np.uint8)
+    nb, blabels, bstats, _ = cv2.connectedComponentsWithStats(1 - part, connectivity=8)
+    if nb > 1:
+        h, w = part.shape
+        x, y = bstats[:, cv2.CC_STAT_LEFT], bstats[:, cv2.CC_STAT_TOP]
+        inner = (
+            (x > 0)
+            & (y > 0)
+            & (x + bstats[:, cv2.CC_STAT_WIDTH] < w)
+            & (y + bstats[:, cv2.CC_STAT_HEIGHT] < h)
+        )
+        small = inner & (bstats[:, cv2.CC_STAT_AREA] < min_hole_cells)
+        small[0] = False  # label 0 is the kept part itself
+        fill = small[blabels] & (part == 0)
+        part[fill] = 1
+    return part
 
 
 def masks_to_polygons(
