@@ -118,7 +118,13 @@ def child(args: argparse.Namespace) -> None:
     from mlsbrn_geo.api import reconstruct
 
     t0 = time.perf_counter()
-    res = reconstruct(args.image, args.model_path, threads=args.threads, tile_overlap_px=args.overlap)
+    res = reconstruct(
+        args.image,
+        args.model_path,
+        threads=args.threads,
+        tile_overlap_px=args.overlap,
+        score_threshold=args.score_threshold,
+    )
     t1 = time.perf_counter()
     out = Path(args.work) / f"out_{Path(args.image).stem}.gpkg"
     res.to_gpkg(out, overwrite=True)
@@ -132,6 +138,7 @@ def child(args: argparse.Namespace) -> None:
         "mpx": w * h / 1e6,
         "tiles": res.run["tiles"],
         "buildings": len(res.buildings),
+        "detections_kept_per_tile": res.run["detections_kept"] / max(1, res.run["tiles"]),
         "total_s": total,
         "mpx_per_s": w * h / 1e6 / total,
         "split_s": split,
@@ -232,6 +239,8 @@ def main(argv=None) -> int:
             cmd += ["--threads", str(args.threads)]
         if args.overlap is not None:
             cmd += ["--overlap", str(args.overlap)]
+        if args.score_threshold is not None:
+            cmd += ["--score-threshold", str(args.score_threshold)]
         proc = subprocess.run(cmd, capture_output=True, text=True)
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode != 0 or not line:
@@ -241,7 +250,8 @@ def main(argv=None) -> int:
         results.append(rec)
         s = rec["split_s"]
         print(
-            f"{size:>6}^2 {rec['mpx']:7.1f} Mpx {rec['tiles']:6d} tiles {rec['buildings']:7d} buildings | "
+            f"{size:>6}^2 {rec['mpx']:7.1f} Mpx {rec['tiles']:6d} tiles {rec['buildings']:7d} buildings "
+            f"({rec['detections_kept_per_tile']:.0f} detections/tile) | "
             f"{rec['total_s']:8.1f} s {rec['mpx_per_s']:6.2f} Mpx/s | read {s['read']:.1f} model {s['model']:.1f} "
             f"post {s['post']:.1f} write {s['write']:.1f} s | non-model {100 * rec['non_model_share']:.1f} % | "
             f"peak RSS {rec['peak_rss_mb']:.0f} MB"

@@ -388,6 +388,7 @@ def _run(
         "tile_overlap_px": overlap,
         "tiles": len(plan),
         "tiles_skipped": sum(r.skipped for r in results),
+        "detections_kept": int(sum(r.n_detections for r in results)),
         "buildings": len(buildings),
         "angle_mode": mode,
         "angle_source": angle_source,

@@ -150,3 +150,18 @@ def test_dominant_angle():
     r = rotate(box(0, 0, 10, 4), 30, origin=(0, 0))
     assert math.isclose(dominant_angle(np.asarray(r.exterior.coords)), 30.0, abs_tol=1e-6)
     assert shapely.is_valid(r)
+
+
+def test_speckled_mask_traces_one_part_with_few_holes():
+    import time
+
+    from mlsbrn_geo.vectorize import MAX_HOLES
+
+    rng = np.random.default_rng(0)
+    bx = (0.0, 0.0, 60.0, 50.0)
+    m = coverage(box(5, 5, 55, 45), bx) * 0.7 + rng.uniform(0, 0.6, (28, 28)).astype(np.float32)
+    t = time.perf_counter()
+    g = mask_to_polygon(m, bx)
+    assert time.perf_counter() - t < 0.5
+    assert g is not None and g.is_valid and len(g.interiors) <= MAX_HOLES
+    assert g.intersection(box(5, 5, 55, 45)).area / box(5, 5, 55, 45).area > 0.8
