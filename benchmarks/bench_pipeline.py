@@ -206,6 +206,7 @@ def main(argv=None) -> int:
     ap.add_argument(
         "--compare-tiles", type=int, default=8, help="tiles for the onnxruntime / torch comparison"
     )
+    ap.add_argument("--score-threshold", type=float, default=None, help="default: the model's")
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
     ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--image", help=argparse.SUPPRESS)
