@@ -95,3 +95,13 @@ def test_cpu_small_config_exports_with_parity(tmp_path):
     export_model(model, cfg, path)
     img = toy_sample(1, size=256, n=6).image.transpose(2, 0, 1)[None].astype(np.float32)
     _parity(model, path, img)
+
+
+def test_evaluate_runs_on_the_onnx_model(trained):
+    from mlsbrn_train.evaluate import OnnxPredictor, evaluate_samples
+
+    _model, _cfg, path, _meta = trained
+    pred = OnnxPredictor(path)
+    assert pred.tile_size == 128 and pred.modules["rofe"]
+    summary = evaluate_samples(pred, [toy_sample(5, size=128), toy_sample(6, size=96)], score_threshold=0.4)
+    assert summary["n_images"] == 2 and set(summary["strict"]) >= {"f1", "precision", "recall"}

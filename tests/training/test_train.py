@@ -157,3 +157,16 @@ def test_cli_train_on_coco_split_then_evaluate_and_export(tmp_path, capsys):
     )  # exists, no --overwrite
     assert "exists" in capsys.readouterr().err
     assert main(["train", str(tmp_path / "missing.yaml")]) != 0
+
+
+def test_evaluate_on_a_synthetic_test_split(tmp_path):
+    pytest.importorskip("mlsbrn_geo.synthetic")
+    from mlsbrn_train.evaluate import evaluate_model
+
+    cfg = _cfg(steps=1)
+    cfg.data = DataConfig(tile_size=128, styles=("suburb",))
+    train(cfg, tmp_path, progress=False, tensorboard=False)  # on-the-fly synthetic data
+    out = tmp_path / "eval.json"
+    summary = evaluate_model(tmp_path / "last.pt", n_synthetic=2, json_out=str(out), progress=False)
+    assert summary["n_images"] == 2 and "synthetic" in summary["data"]
+    assert json.loads(out.read_text())["strict"]["tp"] == summary["strict"]["tp"]
