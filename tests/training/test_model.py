@@ -186,3 +186,15 @@ def test_bad_input_is_explained():
     model = build_model(ModelConfig(**TINY)).eval()
     with pytest.raises(ValueError, match=r"\[B, 3, H, W\]"):
         model(torch.zeros(3, 64, 64))
+
+
+def test_roi_bucket_padding_leaves_losses_unchanged():
+    batch = _batch(["OH", "H"])
+    out = {}
+    for bucket in (1, 32):
+        torch.manual_seed(0)
+        model = build_model(ModelConfig(**{**TINY, "roi_bucket": bucket})).train()
+        torch.manual_seed(1)
+        out[bucket] = {k: float(v.detach()) for k, v in model(*batch).items()}
+    for k in out[1]:
+        assert out[32][k] == pytest.approx(out[1][k], rel=1e-4, abs=1e-6), k

@@ -57,6 +57,7 @@ class ModelConfig:
     rpn_batch_per_image: int = 256
     roi_batch_per_image: int = 256
     roi_positive_fraction: float = 0.25
+    roi_bucket: int = 32  # positive RoIs padded to a multiple of this (CPU kernel cache; 1 = off)
     box_fc: int = 256  # paper 1024
     mask_convs: int = 2  # paper 4
     mask_channels: int = 64  # paper 256

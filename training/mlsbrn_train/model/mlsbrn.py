@@ -144,7 +144,10 @@ class BuildingRoIHeads(RoIHeads):
             pos_boxes.append(p[pos])
             pos_matched.append(mi[pos])
             img_of.append(torch.full((len(pos),), i, dtype=torch.long, device=p.device))
+        valid = [torch.ones(len(b), device=b.device) for b in pos_boxes]
+        self._pad_positives(pos_boxes, pos_matched, img_of, valid)
         img = torch.cat(img_of)
+        valid_all = torch.cat(valid)
         rois = torch.cat(pos_boxes)
         out = self.building_heads(features, pos_boxes, image_shapes)
         m = self.cfg.mask_size
@@ -153,7 +156,7 @@ class BuildingRoIHeads(RoIHeads):
             return torch.cat([t[key][mi] for t, mi in zip(targets, pos_matched)])
 
         def weights(term: str) -> Tensor:
-            return gates[term][img]
+            return gates[term][img] * valid_all
 
         if out["roof_logits"] is not None:
             tgt = torch.cat(
@@ -179,6 +182,25 @@ class BuildingRoIHeads(RoIHeads):
             tgt = H.encode_heights(gather("heights"), rois, gsd)
             losses["height"] = H.height_loss(out["height_enc"], tgt, weights("height"))
         return losses
+
+    def _pad_positives(self, pos_boxes, pos_matched, img_of, valid) -> None:
+        """Pad the positive RoIs to a multiple of ``cfg.roi_bucket`` with zero-weight repeats (in place).
+
+        CPU convolutions (oneDNN) build a kernel per input shape, which costs seconds for the backward
+        pass; the head batch size changes every step, so bucketing it keeps the shapes (and the kernel
+        cache) to a handful. The padded RoIs carry weight 0: losses are unchanged.
+        """
+        bucket = int(self.cfg.roi_bucket)
+        total = sum(len(b) for b in pos_boxes)
+        if bucket <= 1 or total == 0 or total % bucket == 0:
+            return
+        pad = bucket - total % bucket
+        i = next(k for k, b in enumerate(pos_boxes) if len(b))
+        reps = torch.arange(pad, device=pos_boxes[i].device) % len(pos_boxes[i])
+        pos_boxes[i] = torch.cat([pos_boxes[i], pos_boxes[i][reps]])
+        pos_matched[i] = torch.cat([pos_matched[i], pos_matched[i][reps]])
+        img_of[i] = torch.cat([img_of[i], img_of[i][reps]])
+        valid[i] = torch.cat([valid[i], torch.zeros(pad, device=valid[i].device)])
 
     def forward_infer(
         self,
