@@ -81,6 +81,27 @@ def parse_annotation(ann: Dict[str, Any]) -> Optional[BuildingSample]:
     )
 
 
+def read_rgb(path: Path) -> np.ndarray:
+    """Image file -> ``[H, W, 3]`` uint8 RGB. GeoTIFFs are read with rasterio (no libtiff tag warnings;
+    more than 8 bits are scaled by the image maximum), other formats with OpenCV."""
+    if path.suffix.lower() in (".tif", ".tiff"):
+        import rasterio
+
+        with rasterio.open(path) as src:
+            bands = src.read(indexes=list(range(1, min(src.count, 3) + 1)))
+        img = np.moveaxis(bands, 0, -1)
+        if img.shape[2] == 1:
+            img = np.repeat(img, 3, axis=2)
+        if img.dtype != np.uint8:
+            top = max(float(img.max()), 1.0)
+            img = np.clip(img.astype(np.float64) / top * 255.0 + 0.5, 0, 255).astype(np.uint8)
+        return np.ascontiguousarray(img)
+    img = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if img is None:
+        raise InputError(f"cannot read image {path.name}; use 8-bit PNG, JPEG or TIFF")
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+
+
 class CocoBuildings:
     """Map-style access to a BONAI-format COCO file: ``len(ds)``, ``ds[i] -> Sample``."""
 
@@ -124,10 +145,7 @@ class CocoBuildings:
 
     def __getitem__(self, i: int) -> Sample:
         rec = self.images[i]
-        img = cv2.imread(str(self.image_path(rec)), cv2.IMREAD_COLOR)
-        if img is None:
-            raise InputError(f"cannot read image {rec['file_name']}; use 8-bit PNG, JPEG or TIFF")
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        img = read_rgb(self.image_path(rec))
         anns = self.annotations(i)
         buildings = [b for b in (parse_annotation(a) for a in anns) if b is not None]
         usable = [a for a in anns if not (a.get("iscrowd", 0) or a.get("ignore_flag", 0))]
