@@ -23,8 +23,12 @@ import time
 DEFAULT_STEPS = {"tiny": 10, "cpu_small": 5, "default_cpu": 5, "paper": 2}
 
 
-def child(name: str, device: str, steps: int, warmup: int, batch: int, tile: int) -> dict:
+def child(name: str, device: str, steps: int, warmup: int, batch: int, tile: int, threads: int = 0) -> dict:
     import torch
+
+    if threads:
+        torch.set_num_threads(threads)
+
     from mlsbrn_train.config import load_config, packaged_config
     from mlsbrn_train.data.synthetic import SyntheticSource
     from mlsbrn_train.data.targets import collate, to_targets
@@ -86,13 +90,22 @@ def main(argv=None) -> int:
     p.add_argument("--warmup", type=int, default=1)
     p.add_argument("--batch", type=int, default=0, help="override the batch size (0: config's)")
     p.add_argument("--tile", type=int, default=0, help="override the tile size (0: config's)")
+    p.add_argument("--threads", type=int, default=0, help="torch CPU threads (0: torch default)")
     p.add_argument("--json", help="also write the rows here")
     p.add_argument("--child", help=argparse.SUPPRESS)
     a = p.parse_args(argv)
     if a.child:
         print(
             json.dumps(
-                child(a.child, a.device, a.steps or DEFAULT_STEPS.get(a.child, 3), a.warmup, a.batch, a.tile)
+                child(
+                    a.child,
+                    a.device,
+                    a.steps or DEFAULT_STEPS.get(a.child, 3),
+                    a.warmup,
+                    a.batch,
+                    a.tile,
+                    a.threads,
+                )
             )
         )
         return 0
@@ -100,7 +113,7 @@ def main(argv=None) -> int:
     for name in a.configs:
         batch = a.batch or (1 if name == "paper" and not a.device.startswith("cuda") else 0)
         cmd = [sys.executable, __file__, "--child", name, "--device", a.device, "--warmup", str(a.warmup)]
-        cmd += ["--batch", str(batch), "--tile", str(a.tile)]
+        cmd += ["--batch", str(batch), "--tile", str(a.tile), "--threads", str(a.threads)]
         if a.steps:
             cmd += ["--steps", str(a.steps)]
         r = subprocess.run(cmd, capture_output=True, text=True, env=os.environ.copy())

@@ -14,10 +14,18 @@ from typing import List, Optional
 from mlsbrn_geo.errors import InputError, MlsbrnError
 
 
+def _set_threads(n: Optional[int]) -> None:
+    if n:
+        import torch
+
+        torch.set_num_threads(int(n))
+
+
 def _cmd_train(args) -> int:
     from .config import load_config
     from .train import train
 
+    _set_threads(args.threads)
     cfg = load_config(args.config)
     out = Path(args.out) if args.out else Path("runs") / cfg.name
     last = train(
@@ -30,6 +38,7 @@ def _cmd_train(args) -> int:
 def _cmd_evaluate(args) -> int:
     from .evaluate import evaluate_model
 
+    _set_threads(args.threads)
     summary = evaluate_model(
         args.model,
         data=args.data,
@@ -82,6 +91,9 @@ def build_parser() -> argparse.ArgumentParser:
         "--max-steps", type=int, default=None, help="stop after this many steps (schedule unchanged)"
     )
     t.add_argument("--quiet", action="store_true", help="no progress bar")
+    t.add_argument(
+        "--threads", type=int, default=None, help="torch CPU threads (1 is faster on a busy, shared machine)"
+    )
     t.set_defaults(func=_cmd_train)
 
     e = sub.add_parser("evaluate", help="evaluate a checkpoint (.pt) or an exported model (.onnx)")
@@ -96,6 +108,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--json", help="write the summary JSON here")
     e.add_argument("--overwrite", action="store_true")
     e.add_argument("--quiet", action="store_true")
+    e.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     e.set_defaults(func=_cmd_evaluate)
 
     x = sub.add_parser("export", help="export a checkpoint to the mlsbrn ONNX contract")
