@@ -198,3 +198,9 @@ def test_roi_bucket_padding_leaves_losses_unchanged():
         out[bucket] = {k: float(v.detach()) for k, v in model(*batch).items()}
     for k in out[1]:
         assert out[32][k] == pytest.approx(out[1][k], rel=1e-4, abs=1e-6), k
+
+
+def test_pseudo_offsets_clamp_absurd_angles():
+    v = lv.pseudo_offsets_h(np.array([10.0]), 0.5, 50.0, (0.0, 1.0))
+    assert np.hypot(*v[0]) == pytest.approx(10.0 * lv.MAX_TAN / 0.5)
+    assert np.allclose(lv.pseudo_offsets_h(np.array([10.0]), 0.5, -1.0, (0.0, 1.0)), 0.0)

@@ -64,13 +64,18 @@ def gate_table(levels: Tensor) -> Dict[str, Tensor]:
     return out
 
 
+#: Predicted tan(off-nadir) is clamped to [0, MAX_TAN] (about 56 deg) for pseudo boxes: early in
+#: training the PBC head can say anything, and an absurd angle would make absurd boxes.
+MAX_TAN = 1.5
+
+
 def pseudo_offsets_h(
     heights_m: np.ndarray, gsd_m: float, tan_off_nadir: float, sincos: Sequence[float]
 ) -> np.ndarray:
     """Pseudo offsets ``[N, 2]`` px for X^H buildings from predicted image angles (eq. 1)."""
     sin_phi, cos_phi = float(sincos[0]), float(sincos[1])
     phi_deg = float(np.degrees(np.arctan2(sin_phi, cos_phi)))
-    theta_deg = float(np.degrees(np.arctan(max(tan_off_nadir, 0.0))))
+    theta_deg = float(np.degrees(np.arctan(min(max(tan_off_nadir, 0.0), MAX_TAN))))
     return geometry.offset_from_height(np.asarray(heights_m, np.float64), gsd_m, theta_deg, phi_deg).reshape(
         -1, 2
     )
