@@ -37,18 +37,25 @@ def mask_to_polygon(
     bw, bh = x2 - x1, y2 - y1
     if not (bw > 0 and bh > 0) or prob.size == 0:
         return None
-    nw = max(2, int(math.ceil(bw * upsample)))
-    nh = max(2, int(math.ceil(bh * upsample)))
+    # Trace grid: up to `upsample` cells per tile pixel, but no finer than ~4 cells per mask cell
+    # (and never coarser than 2 per pixel): sub-pixel edges on small boxes, bounded cost on large ones.
+    m_side = max(prob.shape[-2:])
+    up = min(float(upsample), max(2.0, 4.0 * m_side / max(bw, bh)))
+    nw = max(2, int(math.ceil(bw * up)))
+    nh = max(2, int(math.ceil(bh * up)))
     grid = cv2.resize(np.asarray(prob, dtype=np.float32), (nw, nh), interpolation=cv2.INTER_LINEAR)
     binary = (grid >= threshold).astype(np.uint8)
     if not binary.any():
         return None
     sx, sy = bw / nw, bh / nh
-    binary = _clean(binary, min_hole_px / (sx * sy))
     contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
     if not contours:
         return None
     hier = hierarchy[0]
+    if len(contours) > 1:  # several parts or holes: clean on the raster first (specks, tiny holes)
+        binary = _clean(binary, min_hole_px / (sx * sy))
+        contours, hierarchy = cv2.findContours(binary, cv2.RETR_CCOMP, cv2.CHAIN_APPROX_SIMPLE)
+        hier = hierarchy[0]
     outers = [i for i in range(len(contours)) if hier[i][3] < 0]
     best = max(outers, key=lambda i: cv2.contourArea(contours[i]) + len(contours[i]) * 1e-3)
 
