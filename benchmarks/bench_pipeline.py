@@ -10,6 +10,9 @@ Models (``--model``):
   backbone, exported to ONNX here by ``mlsbrn_train.export.export_model``. Untrained, so its detections
   are noise, but its compute per tile is the real network's at that size, and its ~100 detections per
   tile exercise the post-processing harder than real imagery does.
+  Its masks are speckled noise, far costlier to trace than a trained model's smooth masks, and at the
+  model's score threshold it keeps ~75 detections per 256^2 tile (real imagery: 5-20); use
+  ``--score-threshold 0.56`` for a realistic count (~12 per tile).
 * ``fixture``: the test fixture graph (one constant building per tile, no compute): isolates the
   non-model cost and the memory scaling.
 * a path to any mlsbrn ``.onnx``.
