@@ -215,3 +215,16 @@ def test_disk_full_leaves_nothing(result, tmp_path, monkeypatch):
     with pytest.raises(OutputError, match="disk full"):
         result.to_cityjson(tmp_path / "b.city.json")
     assert list(tmp_path.iterdir()) == []
+
+
+def test_geographic_image_outputs(tmp_path):
+    truth = write_scene(tmp_path / "geo.tif", crs="EPSG:4326", gsd_m=0.6, n=4, seed=8)
+    res = reconstruct(truth.path, Oracle(truth))
+    res.to_gpkg(tmp_path / "g.gpkg")
+    b = gpd.read_file(tmp_path / "g.gpkg", layer="buildings")
+    assert b.crs.to_epsg() == 4326 and len(b) == 4
+    assert (b["area_m2"] > 100).all()  # metric areas, not square degrees
+    rep = res.to_cityjson(tmp_path / "g.city.json")
+    doc = json.loads((tmp_path / "g.city.json").read_text())
+    assert rep["solids"] is True and rep["schema"] in (True, None)
+    assert doc["metadata"]["referenceSystem"].endswith("/32650")  # CityJSON in the metric work CRS
