@@ -119,6 +119,7 @@ def test_evaluate(files, tmp_path, capsys):
     assert code != 0 and "no such file" in err
 
 
+@pytest.mark.slow  # runs the embedded default model on the sample scene once one is embedded
 def test_demo_runs_or_says_no_default_model(tmp_path, capsys):
     from mlsbrn_geo.api import DEFAULT_MODEL
 
