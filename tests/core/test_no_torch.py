@@ -22,3 +22,16 @@ def test_core_imports_without_torch():
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
     assert out.returncode == 0, out.stderr
     assert out.stdout.strip() == "ok"
+
+
+def test_top_level_api_is_lazy():
+    code = (
+        "import sys, mlsbrn_geo\n"
+        "assert 'mlsbrn_geo.api' not in sys.modules and 'geopandas' not in sys.modules\n"
+        "from mlsbrn_geo.api import reconstruct\n"
+        "assert mlsbrn_geo.reconstruct is reconstruct\n"
+        "print('ok')\n"
+    )
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert out.returncode == 0, out.stderr
+    assert out.stdout.strip() == "ok"

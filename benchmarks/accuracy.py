@@ -1,0 +1,109 @@
+"""Accuracy of a model through the core pipeline on held-out generated scenes.
+
+Scenes are rendered with seeds never used in training (training tiles use seeds from 1000 on; these start
+at 900000), for every city style and off-nadir angles in 5-40 deg; each is written as a GeoTIFF, run
+through ``mlsbrn_geo.api.reconstruct`` exactly as a user would, and compared in map coordinates with its
+truth: strict and reference F1/P/R at IoU 0.5, offset EPE (px), height MAE/RMSE (m), offset-angle MAE
+(deg) and off-nadir error (tan). Prints one JSON document (overall and per style).
+
+    python benchmarks/accuracy.py --model mlsbrn_geo/data/models/default.onnx --scenes 12 --size 512
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+from shapely import affinity
+
+from mlsbrn_geo.api import reconstruct
+from mlsbrn_geo.evaluate import FootprintEvaluator
+from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
+
+FIRST_SEED = 900_000
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--model", default=None, help="ONNX model (default: the embedded default)")
+    p.add_argument("--scenes", type=int, default=12, help="held-out scenes (spread over the styles)")
+    p.add_argument("--size", type=int, default=512)
+    p.add_argument("--gsd", type=float, default=0.5)
+    p.add_argument("--styles", default=",".join(STYLES))
+    p.add_argument("--off-nadir", default="5,40", help="range LO,HI, deg")
+    p.add_argument("--regularise", default="right_angles")
+    p.add_argument("--json", default=None, help="also write the result here")
+    args = p.parse_args(argv)
+
+    styles = [s for s in args.styles.split(",") if s]
+    lo, hi = (float(v) for v in args.off_nadir.split(","))
+    rng = np.random.default_rng(FIRST_SEED)
+    overall = FootprintEvaluator(min_area=500 * args.gsd**2)
+    per_style = {s: FootprintEvaluator(min_area=500 * args.gsd**2) for s in styles}
+    t0 = time.perf_counter()
+    with tempfile.TemporaryDirectory() as tmp:
+        for i in range(args.scenes):
+            style = styles[i % len(styles)]
+            spec = SceneSpec(
+                size=args.size,
+                seed=FIRST_SEED + i,
+                style=style,
+                gsd_m=args.gsd,
+                off_nadir_deg=float(rng.uniform(lo, hi)),
+            )
+            scene = render_scene(spec)
+            folder = Path(tmp) / f"scene{i}"
+            write_scene(scene, folder)
+            res = reconstruct(
+                folder / "image.tif", args.model, regularise=args.regularise, angle_mode="predicted"
+            )
+            truth = scene.buildings
+            b = res.buildings.to_crs(scene.crs) if res.buildings.crs != scene.crs else res.buildings
+            inv = ~scene.transform
+            to_px = (inv.a, inv.b, inv.d, inv.e, inv.xoff, inv.yoff)
+            pred_px = [affinity.affine_transform(g, to_px) for g in b.geometry]
+            kw = dict(
+                pred_polys=pred_px,
+                pred_scores=b["score"].to_numpy(float),
+                gt_polys=[t.footprint for t in truth],
+                pred_offsets=b[["offset_dx_px", "offset_dy_px"]].to_numpy(float),
+                gt_offsets=[t.offset_px for t in truth],
+                pred_heights=b["height_m"].to_numpy(float),
+                gt_heights=[t.height_m for t in truth],
+                pred_view=res.view,
+                gt_view=scene.view,
+            )
+            overall.add_image(**kw)
+            per_style[style].add_image(**kw)
+            s = per_style[style].summary()
+            print(
+                f"scene {i} {style} off-nadir {spec.off_nadir_deg:.1f}: {len(b)} predicted, {len(truth)} true; "
+                f"running strict F1 of the style {s['strict']['f1']:.3f}",
+                file=sys.stderr,
+            )
+    out = {
+        "model": args.model or "embedded default",
+        "scenes": args.scenes,
+        "size": args.size,
+        "gsd_m": args.gsd,
+        "off_nadir_deg": [lo, hi],
+        "first_seed": FIRST_SEED,
+        "regularise": args.regularise,
+        "seconds": round(time.perf_counter() - t0, 1),
+        "overall": overall.summary(),
+        "per_style": {k: v.summary() for k, v in per_style.items()},
+    }
+    text = json.dumps(out, indent=2)
+    print(text)
+    if args.json:
+        Path(args.json).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
