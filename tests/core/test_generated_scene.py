@@ -38,9 +38,17 @@ def test_generated_scene_reproduced(tmp_path, spec_kw):
         22.0,
         az,
     )
-    res = reconstruct(
-        files["image"], Oracle(truth, gsd_m=0.5, max_building_px=110), min_area_m2=1.0, tolerance_m=0.2
+    # the tile overlap must hold the largest building box of this scene (its content varies with the generator)
+    big = int(
+        np.ceil(
+            max(
+                max(b.building_bbox[2] - b.building_bbox[0], b.building_bbox[3] - b.building_bbox[1])
+                for b in bs
+            )
+        )
     )
+    oracle = Oracle(truth, tile_size=max(256, 2 * big + 32), gsd_m=0.5, max_building_px=big + 4)
+    res = reconstruct(files["image"], oracle, min_area_m2=1.0, tolerance_m=0.2)
     assert res.angle_source == "metadata" and res.run["metadata_view_source"] == "tags"
     assert abs(res.view.offset_angle_deg - 70.0) < 0.5 and abs(res.view.off_nadir_deg - 22.0) < 1e-6
     t = gpd.read_file(files["truth"], layer="buildings")
