@@ -204,3 +204,16 @@ def test_pseudo_offsets_clamp_absurd_angles():
     v = lv.pseudo_offsets_h(np.array([10.0]), 0.5, 50.0, (0.0, 1.0))
     assert np.hypot(*v[0]) == pytest.approx(10.0 * lv.MAX_TAN / 0.5)
     assert np.allclose(lv.pseudo_offsets_h(np.array([10.0]), 0.5, -1.0, (0.0, 1.0)), 0.0)
+
+
+@pytest.mark.parametrize("level", ["OH", "H", "N"])
+def test_images_without_buildings_train(level):
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**TINY)).train()
+    empty = toy_sample(0, size=96, n=1).copy(buildings=[])
+    other = with_level(toy_sample(1, size=96, n=2, side=(20, 30)), level)
+    for batch in ([empty, empty], [empty, other]):
+        losses = model(*collate([to_targets(with_level(s, level)) for s in batch]))
+        total = sum(losses.values())
+        assert torch.isfinite(total)
+        total.backward()

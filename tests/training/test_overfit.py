@@ -1,7 +1,6 @@
 """A small model overfits one synthetic image: strict F1 @ IoU 0.5 > 0.9 and offsets within 2 px."""
 
 import pytest
-import torch
 from mlsbrn_train.config import AugmentConfig, DataConfig, ModelConfig, ScheduleConfig, TrainConfig
 from mlsbrn_train.evaluate import TorchPredictor, evaluate_samples
 from mlsbrn_train.train import train
@@ -51,7 +50,6 @@ def one_scene():
 
 @pytest.mark.slow
 def test_overfit_one_synthetic_image(tmp_path):
-    torch.set_num_threads(max(1, min(2, torch.get_num_threads())))
     scene = one_scene()
     train(overfit_config(), tmp_path, source=lambda i: scene, progress=False, tensorboard=False)
     summary = evaluate_samples(TorchPredictor(tmp_path / "last.pt"), [scene], score_threshold=0.5)
