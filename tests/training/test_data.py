@@ -189,3 +189,15 @@ def test_synthetic_source_when_generator_present():
         np.testing.assert_allclose(b.roof.mean(0), b.footprint.mean(0) + b.offset_px, atol=1e-6)
     _img, t = to_targets(src(1))
     assert t["footprint_masks"].shape[1:] == (128, 128)
+
+
+def test_buildings_outside_the_tile_are_dropped():
+    s = toy_sample(8, size=96, n=2, side=(20, 30))
+    b = s.buildings[0]
+    out = T.BuildingSample(
+        footprint=b.footprint + [200, 0], roof=b.roof + [200, 0], offset_px=b.offset_px, height_m=5.0
+    )
+    _img, t = to_targets(s.copy(buildings=s.buildings + [out]))
+    assert t["footprint_boxes"].shape[0] == 2
+    w = t["footprint_boxes"][:, 2:] - t["footprint_boxes"][:, :2]
+    assert bool((w >= 1).all())

@@ -170,3 +170,17 @@ def test_evaluate_on_a_synthetic_test_split(tmp_path):
     summary = evaluate_model(tmp_path / "last.pt", n_synthetic=2, json_out=str(out), progress=False)
     assert summary["n_images"] == 2 and "synthetic" in summary["data"]
     assert json.loads(out.read_text())["strict"]["tp"] == summary["strict"]["tp"]
+
+
+def test_non_finite_step_is_skipped(tmp_path):
+    def source(i):
+        s = toy_sample(i, size=96, n=2, side=(20, 30))
+        if i == 2:  # step 1 (batch of 2): a NaN height makes the height loss NaN
+            s.buildings[0].height_m = float("nan")
+        return s
+
+    with pytest.warns(UserWarning, match="update skipped"):
+        train(_cfg(steps=3), tmp_path, source=source, progress=False, tensorboard=False)
+    state = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert state["step"] == 3
+    assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())

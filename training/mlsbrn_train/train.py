@@ -11,6 +11,7 @@ import csv
 import json
 import random
 import time
+import warnings
 from pathlib import Path
 from typing import Callable, Dict, List, Optional
 
@@ -27,6 +28,7 @@ from .data.targets import collate
 from .model import MLSBRN, build_model
 
 CKPT_NAME = "last.pt"
+MAX_BAD_STEPS = 10  # consecutive non-finite steps before training stops
 
 
 def seed_everything(seed: int) -> None:
@@ -226,6 +228,8 @@ def train(
     acc: Dict[str, float] = {}
     n_acc = 0
     t0 = time.perf_counter()
+    bad_steps = 0
+    gnorm = torch.tensor(0.0)
     it = iter(loader)  # draws DataLoader's base seed from the torch RNG: before restoring it
     if resume:
         _set_rng_state(st["rng"])
@@ -236,20 +240,33 @@ def train(
             targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
             losses = model(images, targets)
             total = sum(losses.values())
-            if not torch.isfinite(total):
-                raise FloatingPointError(f"loss is {float(total)} at step {step}: lower schedule.lr")
             opt.zero_grad(set_to_none=True)
-            total.backward()
-            gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
-            opt.step()
+            if torch.isfinite(total):
+                total.backward()
+                gnorm = torch.nn.utils.clip_grad_norm_(model.parameters(), s.grad_clip)
+            if not torch.isfinite(total) or not torch.isfinite(gnorm):
+                # skip the update (the step still counts, so the data position stays a function of it)
+                bad_steps += 1
+                bad = [k for k, v in losses.items() if not torch.isfinite(v)]
+                warnings.warn(
+                    f"step {step}: non-finite loss/gradient ({bad or 'grad'}); update skipped", stacklevel=1
+                )
+                if bad_steps >= MAX_BAD_STEPS:
+                    raise FloatingPointError(
+                        f"{bad_steps} consecutive non-finite steps (last at {step}): lower schedule.lr or check the data"
+                    )
+                opt.zero_grad(set_to_none=True)
+            else:
+                bad_steps = 0
+                opt.step()
+                for k, v in losses.items():
+                    acc[k] = acc.get(k, 0.0) + float(v.detach())
+                acc["total"] = acc.get("total", 0.0) + float(total.detach())
+                acc["grad_norm"] = acc.get("grad_norm", 0.0) + float(gnorm)
+                n_acc += 1
             sched.step()
             step += 1
-            for k, v in losses.items():
-                acc[k] = acc.get(k, 0.0) + float(v.detach())
-            acc["total"] = acc.get("total", 0.0) + float(total.detach())
-            acc["grad_norm"] = acc.get("grad_norm", 0.0) + float(gnorm)
-            n_acc += 1
-            if step % cfg.log_every == 0 or step == end:
+            if (step % cfg.log_every == 0 or step == end) and n_acc:
                 last = {k: v / n_acc for k, v in acc.items()}
                 last["lr"] = opt.param_groups[0]["lr"]
                 last["sec_per_step"] = (time.perf_counter() - t0) / n_acc

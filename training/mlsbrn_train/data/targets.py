@@ -32,10 +32,24 @@ def poly_box(poly: np.ndarray) -> np.ndarray:
     return np.array([p[:, 0].min(), p[:, 1].min(), p[:, 0].max(), p[:, 1].max()])
 
 
+MIN_BOX_PX = 1.0
+
+
+def _inside(poly, w: int, h: int) -> bool:
+    """Whether the polygon's box, clipped to the tile, is at least ``MIN_BOX_PX`` wide and high."""
+    b = poly_box(poly)
+    return min(b[2], w) - max(b[0], 0) >= MIN_BOX_PX and min(b[3], h) - max(b[1], 0) >= MIN_BOX_PX
+
+
 def to_targets(sample: Sample) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
-    """Image ``[3, H, W]`` float 0..255 and the target dict documented in :mod:`mlsbrn_train.model.mlsbrn`."""
+    """Image ``[3, H, W]`` float 0..255 and the target dict documented in :mod:`mlsbrn_train.model.mlsbrn`.
+
+    Buildings whose footprint lies (almost) outside the tile are dropped: a degenerate box would give
+    infinite box-regression targets.
+    """
     img = np.ascontiguousarray(sample.image[..., :3])
     h, w = img.shape[:2]
+    sample = sample.copy(buildings=[b for b in sample.buildings if _inside(b.footprint, w, h)])
     n = len(sample.buildings)
     fboxes, bboxes, roofs, foots, offs, hts = [], [], [], [], [], []
     for b in sample.buildings:

@@ -343,7 +343,12 @@ class MLSBRN(nn.Module):
                 boxes = lv.pseudo_boxes_h(fb, torch.as_tensor(v, dtype=fb.dtype, device=fb.device), size_hw)
             else:
                 boxes = lv.pseudo_boxes_n(fb, self.cfg.pseudo_n_enlarge, size_hw)
+            keep = ((boxes[:, 2:] - boxes[:, :2]) >= 1.0).all(1)
             d = dict(t)
+            if not bool(keep.all()):  # degenerate (pseudo) boxes would give infinite regression targets
+                n = boxes.shape[0]
+                d = {k: (v[keep] if v.dim() > 0 and v.shape[0] == n else v) for k, v in t.items()}
+                boxes = boxes[keep]
             d["boxes"] = boxes
             d["labels"] = torch.ones((boxes.shape[0],), dtype=torch.int64, device=boxes.device)
             out.append(d)
