@@ -37,7 +37,7 @@ data:
   augment:
     scale_jitter: [0.85, 1.2]
 schedule:
-  steps: 1600
+  steps: 3000
   batch_size: 2
   lr: 0.01
   warmup_iters: 200
