@@ -105,3 +105,26 @@ def test_evaluate_runs_on_the_onnx_model(trained):
     assert pred.tile_size == 128 and pred.modules["rofe"]
     summary = evaluate_samples(pred, [toy_sample(5, size=128), toy_sample(6, size=96)], score_threshold=0.4)
     assert summary["n_images"] == 2 and set(summary["strict"]) >= {"f1", "precision", "recall"}
+
+
+def test_fp16_weights_halve_the_file_and_keep_the_outputs(trained, tmp_path):
+    model, cfg, path, _meta = trained
+    half = tmp_path / "m16.onnx"
+    meta = export_model(model, cfg, half, model_version="test", fp16_weights=True)
+    assert meta.architecture["weights_dtype"].startswith("float16")
+    assert half.stat().st_size < 0.6 * path.stat().st_size
+    proto = onnx.load(str(half))
+    assert any(i.data_type == onnx.TensorProto.FLOAT16 for i in proto.graph.initializer)
+    img = toy_sample(42, size=128).image.transpose(2, 0, 1)[None].astype(np.float32)
+    runs = [
+        ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(OUTPUT_NAMES, {INPUT_NAME: img})
+        for p in (path, half)
+    ]
+    full, fp16 = (dict(zip(OUTPUT_NAMES, r)) for r in runs)
+    assert full["boxes"].shape == fp16["boxes"].shape and full["boxes"].shape[0] > 0
+    # near-tied scores of this barely trained model may swap ranks: pair each box with its nearest twin
+    d = np.abs(full["boxes"][:, None, :] - fp16["boxes"][None, :, :]).max(axis=2)
+    twin = d.argmin(axis=1)
+    assert d.min(axis=1).max() < 0.5  # px, from weight rounding alone
+    assert np.abs(full["roof_masks"] - fp16["roof_masks"][twin]).max() < 0.05
+    assert np.abs(full["off_nadir_tan"] - fp16["off_nadir_tan"]).max() < 1e-2

@@ -60,7 +60,11 @@ def _cmd_export(args) -> int:
     from .export import export_onnx
 
     meta = export_onnx(
-        args.checkpoint, args.output, overwrite=args.overwrite, model_version=args.model_version
+        args.checkpoint,
+        args.output,
+        overwrite=args.overwrite,
+        model_version=args.model_version,
+        fp16_weights=args.fp16_weights,
     )
     print(
         f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
@@ -116,6 +120,11 @@ def build_parser() -> argparse.ArgumentParser:
     x.add_argument("-o", "--output", required=True)
     x.add_argument("--model-version", default=None)
     x.add_argument("--overwrite", action="store_true")
+    x.add_argument(
+        "--fp16-weights",
+        action="store_true",
+        help="store weights as float16 (half the file; computed in float32)",
+    )
     x.set_defaults(func=_cmd_export)
 
     s = sub.add_parser("split", help="make BN_30/70 or 30/30/40 supervision-level splits of a COCO file")

@@ -14,6 +14,7 @@ import warnings
 from pathlib import Path
 from typing import Optional, Tuple
 
+import numpy as np
 import torch
 from torch import Tensor, nn
 
@@ -83,10 +84,46 @@ def metadata_for(model: MLSBRN, cfg, model_version: Optional[str] = None, step: 
     )
 
 
+def store_weights_fp16(proto, min_elements: int = 4096) -> int:
+    """Store the large float32 initializers of ``proto`` as float16, each cast back to float32 in the graph.
+
+    The graph still computes in float32 (onnxruntime folds the casts when the session is built), so only
+    the file shrinks, to about half; the rounding of the weights is the whole accuracy cost. Returns the
+    number of initializers converted.
+    """
+    from onnx import TensorProto, helper, numpy_helper
+
+    casts = []
+    for init in proto.graph.initializer:
+        if init.data_type != TensorProto.FLOAT:
+            continue
+        arr = numpy_helper.to_array(init)
+        if arr.size < min_elements:
+            continue
+        name = init.name
+        init.CopyFrom(numpy_helper.from_array(arr.astype(np.float16), f"{name}__fp16"))
+        casts.append(
+            helper.make_node("Cast", [f"{name}__fp16"], [name], to=TensorProto.FLOAT, name=f"{name}__cast")
+        )
+    nodes = casts + list(proto.graph.node)
+    del proto.graph.node[:]
+    proto.graph.node.extend(nodes)
+    return len(casts)
+
+
 def export_model(
-    model: MLSBRN, cfg, output, overwrite: bool = False, model_version: Optional[str] = None, step: int = 0
+    model: MLSBRN,
+    cfg,
+    output,
+    overwrite: bool = False,
+    model_version: Optional[str] = None,
+    step: int = 0,
+    fp16_weights: bool = False,
 ):
-    """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`."""
+    """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`.
+
+    ``fp16_weights`` stores the weights as float16 (see :func:`store_weights_fp16`), halving the file.
+    """
     import onnx
 
     check_writable(output, overwrite)
@@ -111,6 +148,9 @@ def export_model(
             )
     proto = onnx.load_from_string(buf.getvalue())
     meta = metadata_for(model, cfg, model_version, step)
+    if fp16_weights:
+        store_weights_fp16(proto)
+        meta.architecture["weights_dtype"] = "float16 (computed in float32)"
     for k, v in meta.to_props().items():
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, v
@@ -125,7 +165,11 @@ def export_model(
 
 
 def export_onnx(
-    checkpoint, output, overwrite: bool = False, model_version: Optional[str] = None
+    checkpoint,
+    output,
+    overwrite: bool = False,
+    model_version: Optional[str] = None,
+    fp16_weights: bool = False,
 ) -> ModelMetadata:
     """Export a training checkpoint (``last.pt``) to ``output``."""
     from .train import load_model
@@ -138,7 +182,8 @@ def export_onnx(
         overwrite,
         model_version,
         step=int(model.train_step),  # type: ignore[attr-defined]
+        fp16_weights=fp16_weights,
     )
 
 
-__all__ = ["ContractWrapper", "export_model", "export_onnx", "metadata_for", "Path"]
+__all__ = ["ContractWrapper", "export_model", "export_onnx", "metadata_for", "store_weights_fp16", "Path"]
