@@ -22,5 +22,7 @@ resume=""
 [ -f runs/default/last.pt ] && resume="--resume"
 # shellcheck disable=SC2086
 $PY/mlsbrn-train train "$CFG" --out runs/default --threads "${THREADS:-2}" $resume $DEVICE
-$PY/mlsbrn-train export runs/default/last.pt -o runs/default/model.onnx
-$PY/mlsbrn-train evaluate runs/default/model.onnx --json runs/default/eval.json
+$PY/mlsbrn-train export runs/default/last.pt -o runs/default/model.onnx --fp16-weights --overwrite --model-version "${VERSION:-0.1.0}"
+$PY/mlsbrn-train evaluate runs/default/model.onnx --json runs/default/eval.json --overwrite
+$PY/python benchmarks/accuracy.py --model runs/default/model.onnx --json runs/default/accuracy.json
+# ship it: cp runs/default/model.onnx mlsbrn_geo/data/models/default.onnx

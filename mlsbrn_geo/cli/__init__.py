@@ -31,8 +31,12 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def main(argv: Optional[List[str]] = None) -> int:
-    parser = build_parser()
+def run_command(parser: argparse.ArgumentParser, argv: Optional[List[str]] = None) -> int:
+    """Parse ``argv`` and run the chosen sub-command's ``func``; expected errors -> one line, exit code.
+
+    Shared by ``mlsbrn`` and ``mlsbrn-train``: :class:`MlsbrnError` prints ``PROG COMMAND: error: ...``
+    on stderr without a traceback and returns its ``exit_code``; Ctrl-C returns 130.
+    """
     args = parser.parse_args(argv)
     if not getattr(args, "func", None):
         parser.print_help()
@@ -40,11 +44,15 @@ def main(argv: Optional[List[str]] = None) -> int:
     try:
         return int(args.func(args) or 0)
     except MlsbrnError as exc:
-        print(f"mlsbrn {args.command}: error: {exc}", file=sys.stderr)
+        print(f"{parser.prog} {args.command}: error: {exc}", file=sys.stderr)
         return exc.exit_code
     except KeyboardInterrupt:
-        print(f"mlsbrn {args.command}: interrupted; no output was written", file=sys.stderr)
+        print(f"{parser.prog} {args.command}: interrupted; no output was written", file=sys.stderr)
         return 130
+
+
+def main(argv: Optional[List[str]] = None) -> int:
+    return run_command(build_parser(), argv)
 
 
 if __name__ == "__main__":  # pragma: no cover

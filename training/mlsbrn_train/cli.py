@@ -11,7 +11,8 @@ import sys
 from pathlib import Path
 from typing import List, Optional
 
-from mlsbrn_geo.errors import InputError, MlsbrnError
+from mlsbrn_geo.cli import run_command
+from mlsbrn_geo.errors import InputError
 
 
 def _set_threads(n: Optional[int]) -> None:
@@ -138,19 +139,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Optional[List[str]] = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    if not getattr(args, "func", None):
-        parser.print_help()
-        return 2
-    try:
-        return int(args.func(args) or 0)
-    except MlsbrnError as exc:
-        print(f"mlsbrn-train {args.command}: error: {exc}", file=sys.stderr)
-        return getattr(exc, "exit_code", 1)
-    except KeyboardInterrupt:
-        print(f"mlsbrn-train {args.command}: interrupted", file=sys.stderr)
-        return 130
+    return run_command(build_parser(), argv)
 
 
 __all__ = ["main", "build_parser", "InputError"]
