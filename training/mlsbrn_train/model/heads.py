@@ -31,6 +31,18 @@ def _small_init(layer: nn.Linear, std: float = 0.001) -> nn.Linear:
 HEIGHT_SCALE = 0.5  # encoding h / sqrt(w^2 + h^2) / 0.5
 
 
+def fc_stack(in_features: int, fc: int, *tail: nn.Module) -> nn.Sequential:
+    """Flatten, then two fully connected layers of width ``fc`` with ReLU (the RoI heads' shared FCs)."""
+    return nn.Sequential(
+        nn.Flatten(),
+        nn.Linear(in_features, fc),
+        nn.ReLU(inplace=True),
+        nn.Linear(fc, fc),
+        nn.ReLU(inplace=True),
+        *tail,
+    )
+
+
 def _weighted_mean(per_sample: Tensor, w: Tensor) -> Tensor:
     """``sum(w * x) / max(sum(w), 1)``; zero (graph kept) when no sample is active."""
     if per_sample.numel() == 0:
@@ -124,13 +136,7 @@ class OffsetHead(nn.Module):
         super().__init__()
         self.branches = nn.ModuleList([conv_stack(in_channels, channels, convs, norm) for _ in range(4)])
         out_ch = channels if convs > 0 else in_channels
-        self.fc = nn.Sequential(
-            nn.Flatten(),
-            nn.Linear(out_ch * roi_size * roi_size, fc),
-            nn.ReLU(inplace=True),
-            nn.Linear(fc, fc),
-            nn.ReLU(inplace=True),
-        )
+        self.fc = fc_stack(out_ch * roi_size * roi_size, fc)
         self.out = _small_init(nn.Linear(fc, 2))
 
     def forward(self, x: Tensor) -> Tensor:
@@ -204,14 +210,7 @@ class HeightHead(nn.Module):
         super().__init__()
         self.body = conv_stack(in_channels, channels, convs, norm)
         out_ch = channels if convs > 0 else in_channels
-        self.fc = nn.Sequential(
-            nn.Flatten(),
-            nn.Linear(out_ch * roi_size * roi_size, fc),
-            nn.ReLU(inplace=True),
-            nn.Linear(fc, fc),
-            nn.ReLU(inplace=True),
-            _small_init(nn.Linear(fc, 1)),
-        )
+        self.fc = fc_stack(out_ch * roi_size * roi_size, fc, _small_init(nn.Linear(fc, 1)))
 
     def forward(self, x: Tensor) -> Tensor:
         return self.fc(self.body(x))[:, 0]
