@@ -215,11 +215,12 @@ def reconstruct(
         raise InputError(f"score_threshold={score_threshold}: give a value in [0, 1]")
     if hasattr(image, "name") and hasattr(image, "read") and not isinstance(image, RasterSource):
         image = image.name  # an open rasterio dataset: reopen it by name (windows, masks, tags)
-    predictor = load_model(model, providers, threads)
-    meta = predictor.metadata
+    # the image first: a missing or bad image is reported before anything about the model
     own_source = not isinstance(image, RasterSource)
     source = RasterSource(image, bands=bands, pixel_coords=pixel_coords) if own_source else image
     try:
+        predictor = load_model(model, providers, threads)
+        meta = predictor.metadata
         with rasterio.Env(**_gdal_options(source)):
             return _run(
                 source,
