@@ -184,3 +184,58 @@ def test_non_finite_step_is_skipped(tmp_path):
     state = torch.load(tmp_path / "last.pt", weights_only=False)
     assert state["step"] == 3
     assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
+def test_adamw_optimizer_trains_and_bad_name_is_explained(tmp_path):
+    from mlsbrn_train.train import make_optimizer
+
+    cfg = _cfg(steps=2, optimizer="adamw", lr=2e-4)
+    last = train(cfg, tmp_path, source=_source, progress=False, tensorboard=False)
+    assert all(v == v for v in last.values())
+    state = torch.load(tmp_path / "last.pt", weights_only=False)
+    assert "exp_avg" in next(iter(state["optimizer"]["state"].values()))  # Adam moments, not SGD momentum
+    from mlsbrn_train.model import build_model
+
+    with pytest.raises(InputError, match="optimizer must be"):
+        make_optimizer(build_model(TINY), _cfg(optimizer="lion"))
+
+
+def test_activity_monitor_sees_dead_heads_and_training_warns(tmp_path, monkeypatch):
+    from mlsbrn_train.model import build_model
+    from mlsbrn_train.train import ActivityMonitor
+
+    model = build_model(TINY).eval()
+    mon = ActivityMonitor(model)
+    with torch.no_grad():
+        model(torch.rand(1, 3, 96, 96) * 255)
+    alive = mon.read()
+    assert set(alive) == {"rpn_active", "box_active"} and alive["rpn_active"] > 0.1 and not mon.collapsed
+    with torch.no_grad():  # what one huge update does: every pre-activation negative
+        for conv in model.rpn.head.conv.modules():
+            if isinstance(conv, torch.nn.Conv2d):
+                conv.bias.fill_(-1e4)
+        model.roi_heads.box_head.fc7.bias.fill_(-1e4)
+        model(torch.rand(1, 3, 96, 96) * 255)
+    dead = mon.read()
+    assert dead["rpn_active"] == 0.0 and dead["box_active"] == 0.0 and mon.collapsed
+    mon.remove()
+
+    # the training loop logs the fractions and warns once on a collapse (the detection itself is tested above)
+    monkeypatch.setattr(ActivityMonitor, "collapsed", property(lambda self: True))
+    with pytest.warns(UserWarning, match="heads have collapsed") as record:
+        train(_cfg(steps=3), tmp_path, source=_source, progress=False, tensorboard=False)
+    assert sum("collapsed" in str(r.message) for r in record) == 1
+    rows = list(csv.DictReader(open(tmp_path / "losses.csv")))
+    assert "rpn_active" in rows[0] and "box_active" in rows[0]
+
+
+def test_resumed_log_keeps_earlier_rows_when_columns_change(tmp_path):
+    (tmp_path / "losses.csv").write_text("step,total\n1,5.0\n2,4.0\n")
+    from mlsbrn_train.train import _Logger
+
+    log = _Logger(tmp_path, tensorboard=False)
+    log.log(3, {"total": 3.0, "rpn_active": 0.5})
+    log.close()
+    rows = list(csv.DictReader(open(tmp_path / "losses.csv")))
+    assert [r["step"] for r in rows] == ["1", "2", "3"]
+    assert rows[0]["total"] == "5.0" and rows[0]["rpn_active"] == "" and rows[2]["rpn_active"] == "0.5"

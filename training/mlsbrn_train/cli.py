@@ -66,6 +66,8 @@ def _cmd_export(args) -> int:
         overwrite=args.overwrite,
         model_version=args.model_version,
         fp16_weights=args.fp16_weights,
+        tile_size=args.tile_size,
+        max_building_px=args.max_building_px,
     )
     print(
         f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
@@ -125,6 +127,18 @@ def build_parser() -> argparse.ArgumentParser:
         "--fp16-weights",
         action="store_true",
         help="store weights as float16 (half the file; computed in float32)",
+    )
+    x.add_argument(
+        "--tile-size",
+        type=int,
+        default=None,
+        help="input side of the exported tile, px, a multiple of 32 (default: the training tile)",
+    )
+    x.add_argument(
+        "--max-building-px",
+        type=int,
+        default=None,
+        help="largest building box incl. its roof offset, px; sets the core's tile overlap (default: tile/2)",
     )
     x.set_defaults(func=_cmd_export)
 

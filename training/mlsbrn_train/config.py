@@ -125,8 +125,12 @@ class DataConfig:
 
 @dataclass
 class ScheduleConfig:
-    """SGD schedule of the paper (lr 0.01 for 8 images, warm-up 300 it, steps at 16/24 and 22/24 of training)."""
+    """SGD schedule of the paper (lr 0.01 for 8 images, warm-up 300 it, steps at 16/24 and 22/24 of training).
 
+    ``optimizer: adamw`` uses AdamW (``lr`` then is Adam's step size, e.g. 2e-4; ``momentum`` is ignored).
+    """
+
+    optimizer: str = "sgd"  # sgd | adamw
     steps: int = 2000
     batch_size: int = 2
     lr: float = 0.01

@@ -41,10 +41,19 @@ class ContractWrapper(nn.Module):
         return tuple(r[name] for name in OUTPUT_NAMES)
 
 
-def metadata_for(model: MLSBRN, cfg, model_version: Optional[str] = None, step: int = 0) -> ModelMetadata:
+def metadata_for(
+    model: MLSBRN,
+    cfg,
+    model_version: Optional[str] = None,
+    step: int = 0,
+    tile_size: Optional[int] = None,
+    max_building_px: Optional[int] = None,
+) -> ModelMetadata:
+    """The contract metadata of ``model``; ``tile_size`` (input side, px) defaults to the training tile,
+    ``max_building_px`` (largest building box + offset the core must keep whole, px) to half of it."""
     m = cfg.model
     d = cfg.data
-    tile = d.tile_size
+    tile = int(tile_size or d.tile_size)
     return ModelMetadata(
         model_name=cfg.name,
         model_version=model_version or f"{__version__}+step{step}",
@@ -53,7 +62,7 @@ def metadata_for(model: MLSBRN, cfg, model_version: Optional[str] = None, step: 
         score_threshold=0.5,
         mask_threshold=0.5,
         mask_size=m.mask_size,
-        max_building_px=int(tile // 2),
+        max_building_px=int(max_building_px or tile // 2),
         modules=m.modules(),
         normalisation=Normalisation(
             mean=model.pixel_mean.flatten().tolist(), std=model.pixel_std.flatten().tolist(), in_graph=True
@@ -66,6 +75,7 @@ def metadata_for(model: MLSBRN, cfg, model_version: Optional[str] = None, step: 
             "batch_size": cfg.schedule.batch_size,
             "lr": cfg.schedule.lr,
             "seed": cfg.seed,
+            "tile_size": d.tile_size,
         },
         architecture={
             "network": "MLS-BRN (torchvision detection parts)",
@@ -119,15 +129,22 @@ def export_model(
     model_version: Optional[str] = None,
     step: int = 0,
     fp16_weights: bool = False,
+    tile_size: Optional[int] = None,
+    max_building_px: Optional[int] = None,
 ):
     """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`.
 
     ``fp16_weights`` stores the weights as float16 (see :func:`store_weights_fp16`), halving the file.
+    ``tile_size`` is the exported input side in pixels (default: the training tile). The network is fully
+    convolutional, so a larger inference tile than the training tile is fine and means fewer overlapping
+    tiles per scene; ``max_building_px`` sets the tile overlap the core uses (default: half the tile).
     """
     import onnx
 
     check_writable(output, overwrite)
-    tile = cfg.data.tile_size
+    tile = int(tile_size or cfg.data.tile_size)
+    if tile % 32:
+        raise ValueError(f"tile_size {tile} must be a multiple of 32")
     wrapper = ContractWrapper(model.cpu()).eval()
     dummy = torch.full((1, 3, tile, tile), 127.0)
     # a textured dummy so that the traced graph sees detections (shapes stay dynamic in K)
@@ -147,7 +164,7 @@ def export_model(
                 dynamic_axes={n: {0: "K"} for n in OUTPUT_NAMES[:6]},
             )
     proto = onnx.load_from_string(buf.getvalue())
-    meta = metadata_for(model, cfg, model_version, step)
+    meta = metadata_for(model, cfg, model_version, step, tile, max_building_px)
     if fp16_weights:
         store_weights_fp16(proto)
         meta.architecture["weights_dtype"] = "float16 (computed in float32)"
@@ -170,8 +187,10 @@ def export_onnx(
     overwrite: bool = False,
     model_version: Optional[str] = None,
     fp16_weights: bool = False,
+    tile_size: Optional[int] = None,
+    max_building_px: Optional[int] = None,
 ) -> ModelMetadata:
-    """Export a training checkpoint (``last.pt``) to ``output``."""
+    """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`)."""
     from .train import load_model
 
     model = load_model(checkpoint, "cpu")
@@ -183,6 +202,8 @@ def export_onnx(
         model_version,
         step=int(model.train_step),  # type: ignore[attr-defined]
         fp16_weights=fp16_weights,
+        tile_size=tile_size,
+        max_building_px=max_building_px,
     )
 
 

@@ -72,11 +72,13 @@ def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
         if not p.requires_grad:
             continue
         (no_decay if p.ndim <= 1 else decay).append(p)
-    opt = torch.optim.SGD(
-        [{"params": decay, "weight_decay": s.weight_decay}, {"params": no_decay, "weight_decay": 0.0}],
-        lr=s.lr,
-        momentum=s.momentum,
-    )
+    groups = [{"params": decay, "weight_decay": s.weight_decay}, {"params": no_decay, "weight_decay": 0.0}]
+    if s.optimizer == "sgd":
+        opt: torch.optim.Optimizer = torch.optim.SGD(groups, lr=s.lr, momentum=s.momentum)
+    elif s.optimizer == "adamw":
+        opt = torch.optim.AdamW(groups, lr=s.lr)
+    else:
+        raise InputError(f"schedule.optimizer must be 'sgd' or 'adamw', got '{s.optimizer}'")
     sched = torch.optim.lr_scheduler.LambdaLR(opt, lr_lambda(cfg))
     return opt, sched
 
@@ -124,6 +126,47 @@ def load_model(ckpt_path, device: str = "cpu") -> MLSBRN:
     return model.eval().to(device)
 
 
+class ActivityMonitor:
+    """Fraction of active (> 0) ReLU outputs of the RPN head and the box head, from forward hooks.
+
+    Training from scratch with too high a learning rate can kill these heads (all ReLUs dead after one
+    large update): every proposal then gets the same score and the run is lost although the losses look
+    merely flat. ``collapsed`` says so, so that training warns early instead of after hours.
+    """
+
+    def __init__(self, model: MLSBRN) -> None:
+        self._sum: Dict[str, float] = {}
+        self._n: Dict[str, int] = {}
+        self.active: Dict[str, float] = {}
+        self._hooks = [
+            model.rpn.head.conv.register_forward_hook(self._hook("rpn_active")),
+            model.roi_heads.box_head.register_forward_hook(self._hook("box_active")),
+        ]
+
+    def _hook(self, name: str):
+        def f(_module, _inp, out) -> None:
+            if isinstance(out, (list, tuple)):
+                out = torch.cat([o.detach().flatten() for o in out])
+            self._sum[name] = self._sum.get(name, 0.0) + float((out.detach() > 0).float().mean())
+            self._n[name] = self._n.get(name, 0) + 1
+
+        return f
+
+    def read(self) -> Dict[str, float]:
+        """Mean active fractions since the last read (also kept in ``active``)."""
+        self.active = {k: self._sum[k] / self._n[k] for k in self._sum}
+        self._sum, self._n = {}, {}
+        return dict(self.active)
+
+    @property
+    def collapsed(self) -> bool:
+        return bool(self.active) and max(self.active.values()) < 0.01
+
+    def remove(self) -> None:
+        for h in self._hooks:
+            h.remove()
+
+
 class _Logger:
     def __init__(self, out: Path, tensorboard: bool) -> None:
         self.csv_path = out / "losses.csv"
@@ -140,18 +183,17 @@ class _Logger:
     def log(self, step: int, row: Dict[str, float]) -> None:
         row = {"step": step, **row}
         if self.fields is None:
-            exists = self.csv_path.exists()
             self.fields = list(row)
-            if exists:
-                with open(self.csv_path) as f:
-                    header = f.readline().strip().split(",")
-                if header == self.fields:
-                    pass
-                else:
-                    exists = False
-            if not exists:
-                with open(self.csv_path, "w", newline="") as f:
-                    csv.writer(f).writerow(self.fields)
+            old: List[Dict[str, str]] = []
+            if self.csv_path.exists():  # a resumed run: keep the earlier rows, under the current columns
+                with open(self.csv_path, newline="") as f:
+                    reader = csv.DictReader(f)
+                    self.fields += [k for k in (reader.fieldnames or []) if k not in self.fields]
+                    old = list(reader)
+            with open(self.csv_path, "w", newline="") as f:
+                w = csv.writer(f)
+                w.writerow(self.fields)
+                w.writerows([[r.get(k, "") for k in self.fields] for r in old])
         with open(self.csv_path, "a", newline="") as f:
             csv.writer(f).writerow([row.get(k, "") for k in self.fields])
         if self.tb is not None:
@@ -224,6 +266,8 @@ def train(
 
         bar = tqdm(total=end, initial=step, desc=cfg.name, unit="step")
     model.train()
+    monitor = ActivityMonitor(model)
+    warned_collapse = False
     last: Dict[str, float] = {}
     acc: Dict[str, float] = {}
     n_acc = 0
@@ -270,6 +314,15 @@ def train(
                 last = {k: v / n_acc for k, v in acc.items()}
                 last["lr"] = opt.param_groups[0]["lr"]
                 last["sec_per_step"] = (time.perf_counter() - t0) / n_acc
+                last.update(monitor.read())
+                if monitor.collapsed and not warned_collapse:
+                    warned_collapse = True
+                    warnings.warn(
+                        f"step {step}: the RPN and box heads have collapsed (under 1 % active units: "
+                        f"{monitor.active}); every proposal now scores the same. Restart with a lower "
+                        "schedule.lr or a longer warm-up",
+                        stacklevel=1,
+                    )
                 logger.log(step, last)
                 acc, n_acc, t0 = {}, 0, time.perf_counter()
                 if bar is not None:
@@ -279,6 +332,7 @@ def train(
             if step % cfg.ckpt_every == 0 or step == end:
                 save_checkpoint(ckpt, model, opt, sched, step, cfg)
     finally:
+        monitor.remove()
         if bar is not None:
             bar.close()
         logger.close()
