@@ -130,3 +130,40 @@ def test_fp16_weights_halve_the_file_and_keep_the_outputs(trained, tmp_path):
     assert same.mean() >= 0.95, np.sort(gap)[-5:]
     assert np.abs(full["roof_masks"][same] - fp16["roof_masks"][twin[same]]).max() < 0.05
     assert np.abs(full["off_nadir_tan"] - fp16["off_nadir_tan"]).max() < 1e-2
+
+
+def test_export_at_a_larger_tile_than_training(trained, tmp_path):
+    model, cfg, _path, _meta = trained  # trained on 128 px tiles
+    path = tmp_path / "big.onnx"
+    meta = export_model(model, cfg, path, tile_size=256, max_building_px=100)
+    assert meta.tile_size == 256 and meta.max_building_px == 100
+    assert meta.training["tile_size"] == 128
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    assert sess.get_inputs()[0].shape == [1, 3, 256, 256]
+    assert model.roi_heads.detections_per_img == cfg.model.detections_per_img  # caller's model untouched
+    # limits scale with the tile area (4x): same outputs as a torch copy with the scaled limits
+    import copy
+
+    from mlsbrn_train.export import scale_limits_to_tile
+
+    big = copy.deepcopy(model)
+    scale_limits_to_tile(big, 4.0)
+    assert big.roi_heads.detections_per_img == 4 * cfg.model.detections_per_img
+    assert big.rpn._post_nms_top_n["testing"] == 4 * cfg.model.rpn_post_nms_test
+    img = np.concatenate(
+        [np.concatenate([toy_sample(k + 2 * j, size=128).image for k in range(2)], 1) for j in range(2)], 0
+    )
+    x = img.transpose(2, 0, 1)[None].astype(np.float32)
+    got = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(["boxes"], {INPUT_NAME: x})[
+        0
+    ]
+    with torch.no_grad():
+        ref = big.eval()(torch.from_numpy(x))[0]["boxes"].numpy()
+    assert (
+        got.shape == ref.shape and got.shape[0] > cfg.model.detections_per_img
+    )  # more than one tile's limit
+    # same set of boxes (an untrained net has many tied scores, so the order may differ)
+    d = np.abs(got[:, None, :] - ref[None, :, :]).max(-1).min(1)
+    assert d.max() <= TOL["boxes"]
+    with pytest.raises(ValueError, match="multiple of 32"):
+        export_model(model, cfg, tmp_path / "bad.onnx", tile_size=200)

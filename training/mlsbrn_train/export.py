@@ -9,6 +9,7 @@ into ``metadata_props`` and is validated again after writing.
 
 from __future__ import annotations
 
+import copy
 import io
 import warnings
 from pathlib import Path
@@ -94,6 +95,20 @@ def metadata_for(
     )
 
 
+def scale_limits_to_tile(model: MLSBRN, area_ratio: float) -> None:
+    """Scale the per-image test limits (RPN pre/post-NMS proposals, detections) by the tile area ratio.
+
+    The limits are set for the training tile; an inference tile with ``area_ratio`` times its area holds
+    about that many times more buildings.
+    """
+    if area_ratio <= 1.0:
+        return
+    rpn = model.rpn
+    for d in (rpn._pre_nms_top_n, rpn._post_nms_top_n):
+        d["testing"] = int(round(d["testing"] * area_ratio))
+    model.roi_heads.detections_per_img = int(round(model.roi_heads.detections_per_img * area_ratio))
+
+
 def store_weights_fp16(proto, min_elements: int = 4096) -> int:
     """Store the large float32 initializers of ``proto`` as float16, each cast back to float32 in the graph.
 
@@ -145,6 +160,9 @@ def export_model(
     tile = int(tile_size or cfg.data.tile_size)
     if tile % 32:
         raise ValueError(f"tile_size {tile} must be a multiple of 32")
+    if tile > cfg.data.tile_size:  # on a copy: the caller's model keeps its limits
+        model = copy.deepcopy(model)
+        scale_limits_to_tile(model, (tile / cfg.data.tile_size) ** 2)
     wrapper = ContractWrapper(model.cpu()).eval()
     dummy = torch.full((1, 3, tile, tile), 127.0)
     # a textured dummy so that the traced graph sees detections (shapes stay dynamic in K)
@@ -207,4 +225,12 @@ def export_onnx(
     )
 
 
-__all__ = ["ContractWrapper", "export_model", "export_onnx", "metadata_for", "store_weights_fp16", "Path"]
+__all__ = [
+    "ContractWrapper",
+    "export_model",
+    "export_onnx",
+    "metadata_for",
+    "scale_limits_to_tile",
+    "store_weights_fp16",
+    "Path",
+]
