@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import List, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import cv2
 import numpy as np
@@ -17,6 +17,8 @@ import numpy as np
 SHIFT = 4
 ONE = 1 << SHIFT
 HALF = ONE // 2
+
+Color = Tuple[float, float, float]
 
 
 def to_fixed(pts: np.ndarray) -> np.ndarray:
@@ -34,15 +36,16 @@ class BuildingDraw:
     shadow_quads: np.ndarray  # non-convex: [E, 4, 2] swept edge quads
     walls: np.ndarray  # [W, 4, 2] sensor-facing wall quads, far to near
     wall_rgb: np.ndarray  # [W, 3]
-    lines: List[Tuple[np.ndarray, Tuple[float, float, float]]]  # floor / window lines: [L, 2, 2], colour
+    wall_colors: List[Color]  # wall_rgb as OpenCV colours
+    lines: List[Tuple[np.ndarray, Color]]  # floor / window lines: [L, 2, 2], colour
     roof_rings: List[np.ndarray]
     roof_rgb: np.ndarray  # flat roof colour (sunlit)
-    gable: List[Tuple[np.ndarray, np.ndarray]]  # (quad [4, 2], rgb) per roof plane
+    gable: List[Tuple[np.ndarray, Color]]  # (quad [4, 2], colour) per roof plane
     ridge: Optional[np.ndarray]
     outline: bool
     clutter: List[
-        Tuple[Optional[np.ndarray], np.ndarray, np.ndarray, np.ndarray]
-    ]  # shadow, sides, top, top rgb
+        Tuple[Optional[np.ndarray], np.ndarray, np.ndarray, Color]
+    ]  # shadow, sides, top, top colour
     clutter_shadow_rgb: np.ndarray
 
 
@@ -59,6 +62,9 @@ def _next_index(lengths: List[int]) -> np.ndarray:
         if len(_NEXT) < 256:
             _NEXT[key] = idx
     return idx
+
+
+_NO_QUADS = np.zeros((0, 4, 2), dtype=np.int32)
 
 
 def _is_convex(r: np.ndarray) -> bool:
@@ -88,10 +94,6 @@ class DrawContext:
         self.window_contrast = look.window_contrast
         pitch = math.radians(30.0)
         self.sin_pitch, self.cos_pitch = math.sin(pitch), math.cos(pitch)
-
-
-def _fixed_vec(v: np.ndarray) -> np.ndarray:
-    return np.array([int(round(float(v[0]) * ONE)), int(round(float(v[1]) * ONE))], dtype=np.int32)
 
 
 def prepare_building(model, b, v: np.ndarray) -> BuildingDraw:
@@ -152,116 +154,177 @@ def prepare_buildings(model, blds: List, offsets: np.ndarray) -> List[BuildingDr
         ids = np.array([b.id for b in blds])
         tone = 0.85 + 0.3 * ((ids[wb] * 7 + rank) % 5) / 4.0
         rgb_all = rgb_all * np.where(glass[wb], tone, 1.0)[:, None]
+    wall_colors_all = list(map(tuple, rgb_all.tolist()))
     roof_fx = fixed + dv_b[vert_bld]
     roof_rgb_all = np.array([b.roof_rgb for b in blds]).reshape(nb, 3)
     roof_lit = roof_rgb_all * ctx.flat_light
+    shadow_end = fixed + ds_b[vert_bld]  # footprint vertices at the end of the shadow sweep
+    swept = np.stack([fixed, fixed_n, fixed_n + ds_b[vert_bld], shadow_end], axis=1)  # [V, 4, 2] edge sweeps
+    gable_shade: Dict[Tuple[float, float], np.ndarray] = {}
+    lines_b = (
+        _wall_lines(blds, verts, vn, wi, wb, ln, offsets, mag_b, rgb_all * ctx.window_contrast)
+        if ctx.detail and len(wi)
+        else [[] for _ in blds]
+    )
+    n_ext = [len(b.rings[0]) for b in blds]
+    clutter_b = _clutter(ctx, blds, offsets, roof_fx, bld_start.tolist(), n_ext, roof_lit)
+    spans = zip(bld_start.tolist(), (bld_start + bld_nv).tolist(), w_lo.tolist(), w_hi.tolist())
 
     out: List[BuildingDraw] = []
-    for k, b in enumerate(blds):
-        s0, s1 = int(bld_start[k]), int(bld_start[k] + bld_nv[k])
-        lens = [len(r) for r in b.rings]
-        cuts = np.cumsum(lens)[:-1]
+    for k, (b, (s0, s1, a, z)) in enumerate(zip(blds, spans)):
         f_b = fixed[s0:s1]
-        rings_fx = [f_b] if len(lens) == 1 else np.split(f_b, cuts)
         roof_b = roof_fx[s0:s1]
-        roof_rings = [roof_b] if len(lens) == 1 else np.split(roof_b, cuts)
-        ds = ds_b[k]
+        if len(b.rings) == 1:
+            rings_fx, roof_rings = [f_b], [roof_b]
+        else:
+            cuts = np.cumsum([len(r) for r in b.rings])[:-1]
+            rings_fx, roof_rings = np.split(f_b, cuts), np.split(roof_b, cuts)
         hull = None
         ends_b: List[np.ndarray] = []
-        squads = np.zeros((0, 4, 2), dtype=np.int32)
+        squads = _NO_QUADS
         convex = b.shape in ("rect", "round") or (
-            b.shape == "custom" and len(lens) == 1 and _is_convex(b.rings[0])
+            b.shape == "custom" and len(b.rings) == 1 and _is_convex(b.rings[0])
         )
         if convex:
-            hull = cv2.convexHull(np.concatenate([f_b, f_b + ds])).reshape(-1, 2)
+            hull = cv2.convexHull(np.concatenate([f_b, shadow_end[s0:s1]])).reshape(-1, 2)
         else:
-            fn_b = fixed_n[s0:s1]
-            ends_b = [r + ds for r in rings_fx]
-            squads = np.stack([f_b, fn_b, fn_b + ds, f_b + ds], axis=1)
-        a, z = int(w_lo[k]), int(w_hi[k])
-        walls = quads_all[a:z]
-        wall_rgb = rgb_all[a:z]
-        lines: List[Tuple[np.ndarray, Tuple[float, float, float]]] = []
+            e_b = shadow_end[s0:s1]
+            ends_b = [e_b] if len(b.rings) == 1 else np.split(e_b, cuts)
+            squads = swept[s0:s1]
         v = offsets[k]
-        if ctx.detail and z > a:
-            spacing = b.floor_m * float(mag_b[k]) / b.height_m
-            if spacing >= 3.0:
-                lines = _wall_lines(b, verts, vn, wi[a:z], ln, v, spacing, wall_rgb * ctx.window_contrast)
         roof_rgb = roof_lit[k]
-        gable: List[Tuple[np.ndarray, np.ndarray]] = []
+        gable: List[Tuple[np.ndarray, Color]] = []
         ridge = None
         if b.roof_type == "gable" and b.gable_planes:
             for quad, nd in b.gable_planes:
-                n_h = ctx.lin @ nd
-                n_h = n_h / (math.hypot(float(n_h[0]), float(n_h[1])) + 1e-12)
-                cos_i = (
-                    n_h[0] * ctx.sun3[0] + n_h[1] * ctx.sun3[1]
-                ) * ctx.sin_pitch + ctx.cos_pitch * ctx.sun3[2]
-                rgb = roof_rgb_all[k] * (amb + (1.0 - amb) * max(0.0, float(cos_i)))
-                gable.append((np.rint((quad + v) * ONE - HALF).astype(np.int32), rgb))
+                key = (float(nd[0]), float(nd[1]))
+                shade = gable_shade.get(key)
+                if shade is None:  # most planes share a few directions (lot frames at 0 / 90 degrees)
+                    shade = gable_shade[key] = _gable_shade(ctx, nd)
+                rgb = roof_rgb_all[k] * shade
+                gable.append((np.rint((quad + v) * ONE - HALF).astype(np.int32), _c(rgb)))
             if b.ridge_axis is not None:
                 ridge = np.rint((b.ridge_axis + v) * ONE - HALF).astype(np.int32)
-        clutter = _clutter(ctx, b, v, roof_rings[0], roof_rgb) if b.clutter else []
         out.append(
             BuildingDraw(
                 rings=rings_fx,
                 shadow_hull=hull,
                 shadow_rings_end=ends_b,
                 shadow_quads=squads,
-                walls=walls,
-                wall_rgb=wall_rgb,
-                lines=lines,
+                walls=quads_all[a:z],
+                wall_rgb=rgb_all[a:z],
+                wall_colors=wall_colors_all[a:z],
+                lines=lines_b[k],
                 roof_rings=roof_rings,
                 roof_rgb=roof_rgb,
                 gable=gable,
                 ridge=ridge,
                 outline=ctx.detail and b.height_m > 8.0 and (b.id % 3) != 0 and not gable,
-                clutter=clutter,
+                clutter=clutter_b[k],
                 clutter_shadow_rgb=roof_rgb_all[k] * amb,
             )
         )
     return out
 
 
-def _clutter(ctx: DrawContext, b, v: np.ndarray, roof_ring: np.ndarray, roof_rgb: np.ndarray) -> list:
-    ext = (roof_ring.astype(np.float32) / ONE).reshape(-1, 1, 2)
-    out = []
-    for box in b.clutter:
-        base = np.rint((box.quad + v) * ONE - HALF).astype(np.int32)
-        tip = base + _fixed_vec(ctx.shadow_per_m * box.height_m)
+def _gable_shade(ctx: DrawContext, nd: np.ndarray) -> np.ndarray:
+    """Light factor [3] of a 30-degree roof plane facing ``nd`` (outward horizontal direction, px)."""
+    n_h = ctx.lin @ nd
+    n_h = n_h / (math.hypot(float(n_h[0]), float(n_h[1])) + 1e-12)
+    cos_i = (n_h[0] * ctx.sun3[0] + n_h[1] * ctx.sun3[1]) * ctx.sin_pitch + ctx.cos_pitch * ctx.sun3[2]
+    return ctx.amb + (1.0 - ctx.amb) * max(0.0, float(cos_i))
+
+
+def _clutter(
+    ctx: DrawContext,
+    blds: List,
+    offsets: np.ndarray,
+    roof_fx: np.ndarray,
+    starts: List[int],
+    n_ext: List[int],
+    roof_lit: np.ndarray,
+) -> List[list]:
+    """Per building, each rooftop box as (fixed-point shadow or ``None`` where the shadow leaves the
+    roof, sides, top, top colour); ``roof_fx``: all roof vertices, building ``k``'s exterior at
+    ``starts[k]`` (``n_ext[k]`` vertices)."""
+    out: List[list] = [[] for _ in blds]
+    owner = [k for k, b in enumerate(blds) for _ in b.clutter]
+    if not owner:
+        return out
+    boxes = [box for b in blds for box in b.clutter]
+    kk = np.asarray(owner)
+    base_all = np.rint((np.array([box.quad for box in boxes]) + offsets[kk][:, None, :]) * ONE - HALF)
+    base_all = base_all.astype(np.int32)
+    hb = np.array([box.height_m for box in boxes])[:, None]
+    tip_all = base_all + np.rint(ctx.shadow_per_m * hb * ONE).astype(np.int32)[:, None, :]
+    top_all = base_all + np.rint(ctx.per_m * hb * ONE).astype(np.int32)[:, None, :]
+    colors = (roof_lit[kk] * np.array([box.tone for box in boxes])[:, None]).tolist()
+    ext = None
+    for j, k in enumerate(owner):
+        if j == 0 or owner[j - 1] != k:
+            ext = (roof_fx[starts[k] : starts[k] + n_ext[k]].astype(np.float32) / ONE).reshape(-1, 1, 2)
+        base, tip, top = base_all[j], tip_all[j], top_all[j]
         sh = None
-        if all(cv2.pointPolygonTest(ext, (float(p[0]) / ONE, float(p[1]) / ONE), False) >= 0 for p in tip):
+        if all(cv2.pointPolygonTest(ext, (x / ONE, y / ONE), False) >= 0 for x, y in tip.tolist()):
             sh = cv2.convexHull(np.concatenate([base, tip])).reshape(-1, 2)
-        top = base + _fixed_vec(ctx.per_m * box.height_m)
         sides = cv2.convexHull(np.concatenate([base, top])).reshape(-1, 2)
-        out.append((sh, sides, top, roof_rgb * box.tone))
+        out[k].append((sh, sides, top, tuple(colors[j])))
     return out
 
 
 def _wall_lines(
-    b, verts, vn, vis, ln, v, spacing, rgbs
-) -> List[Tuple[np.ndarray, Tuple[float, float, float]]]:
-    """Floor bands and window columns of the visible walls, as fixed-point segments per wall."""
-    ts = (np.arange(1, int(b.height_m / b.floor_m)) * b.floor_m / b.height_m)[:80]
-    out = []
-    for k, e in enumerate(vis):
-        a0, e0 = verts[e], vn[e]
-        segs = []
-        if len(ts):
-            segs.append(np.stack([a0 + ts[:, None] * v, e0 + ts[:, None] * v], axis=1))
-        n_cols = int(ln[e] / max(spacing, 3.0))
-        if 2 <= n_cols <= 120:
-            s = (np.arange(1, n_cols) / n_cols)[:, None]
-            p0 = a0 + s * (e0 - a0)
-            segs.append(np.stack([p0, p0 + v], axis=1))
-        if segs:
-            rgb = rgbs[k]
-            out.append(
-                (
-                    np.rint(np.concatenate(segs) * ONE - HALF).astype(np.int32),
-                    (float(rgb[0]), float(rgb[1]), float(rgb[2])),
-                )
-            )
+    blds: List,
+    verts: np.ndarray,
+    vn: np.ndarray,
+    wi: np.ndarray,
+    wb: np.ndarray,
+    ln: np.ndarray,
+    offsets: np.ndarray,
+    mag_b: np.ndarray,
+    rgbs: np.ndarray,
+) -> List[List[Tuple[np.ndarray, Color]]]:
+    """Per building, the floor bands and window columns of its visible walls, as (fixed-point segments
+    ``[L, 2, 2]``, floors first, then columns; line colour) per wall, vectorised over all walls.
+
+    ``wi``: vertex index of each visible wall's start, ``wb`` its building (sorted), ``rgbs`` [W, 3]
+    the line colours; ``verts`` / ``vn`` wall start / end points and ``ln`` wall lengths (px).
+    """
+    out: List[List[Tuple[np.ndarray, Color]]] = [[] for _ in blds]
+    heights = np.array([b.height_m for b in blds])
+    floor = np.array([b.floor_m for b in blds])
+    spacing = floor * mag_b / heights  # px between window columns
+    sel = np.flatnonzero((spacing >= 3.0)[wb])
+    if not len(sel):
+        return out
+    e, k = wi[sel], wb[sel]
+    a0, e0, v = verts[e], vn[e], offsets[k]
+    n_t = np.minimum(np.maximum((heights / floor).astype(np.int64) - 1, 0), 80)[k]  # floor lines per wall
+    n_cols = (ln[e] / np.maximum(spacing, 3.0)[k]).astype(np.int64)
+    n_c = np.where((n_cols >= 2) & (n_cols <= 120), n_cols - 1, 0)  # window column lines per wall
+    n_seg = n_t + n_c
+    ends = np.cumsum(n_seg)
+    start = ends - n_seg
+    segs = np.empty((int(ends[-1]), 2, 2))
+    for count, first in ((n_t, start), (n_c, start + n_t)):
+        total = int(count.sum())
+        if not total:
+            continue
+        w = np.repeat(np.arange(len(sel)), count)
+        j = np.arange(1, total + 1) - np.repeat(np.cumsum(count) - count, count)  # 1 .. count per wall
+        if count is n_t:  # floor t at height fraction t * floor / height, from the wall base upwards
+            tv = (j * floor[k[w]] / heights[k[w]])[:, None] * v[w]
+            p0, p1 = a0[w] + tv, e0[w] + tv
+        else:  # column j of n at j / n along the wall, base to top
+            p0 = a0[w] + (j / n_cols[w])[:, None] * (e0 - a0)[w]
+            p1 = p0 + v[w]
+        rows = first[w] + j - 1
+        segs[rows, 0] = p0
+        segs[rows, 1] = p1
+    fx = np.rint(segs * ONE - HALF).astype(np.int32)
+    colors = rgbs[sel].tolist()
+    for q, (s0, s1, kq) in enumerate(zip(start.tolist(), ends.tolist(), k.tolist())):
+        if s1 > s0:
+            out[kq].append((fx[s0:s1], tuple(colors[q])))
     return out
 
 
@@ -300,8 +363,8 @@ def draw_building(
 ) -> None:
     """Draw walls (far to near), the roof and rooftop clutter of one building."""
     img, cls, ids, roof_ids = canvas.img, canvas.cls, canvas.ids, canvas.roof_ids
-    for q, rgb in zip(bd.walls - off, bd.wall_rgb):
-        cv2.fillConvexPoly(img, q, _c(rgb), cv2.LINE_8, SHIFT)
+    for q, rgb in zip(bd.walls - off, bd.wall_colors):
+        cv2.fillConvexPoly(img, q, rgb, cv2.LINE_8, SHIFT)
         cv2.fillConvexPoly(roof_ids, q, 0, cv2.LINE_8, SHIFT)
         if cls is not None:
             cv2.fillConvexPoly(cls, q, class_facade, cv2.LINE_8, SHIFT)
@@ -311,7 +374,7 @@ def draw_building(
     if bd.gable:
         for quad, rgb in bd.gable:
             q = quad - off
-            cv2.fillConvexPoly(img, q, _c(rgb), cv2.LINE_8, SHIFT)
+            cv2.fillConvexPoly(img, q, rgb, cv2.LINE_8, SHIFT)
             cv2.fillConvexPoly(roof_ids, q, int(bid), cv2.LINE_8, SHIFT)
             if cls is not None:
                 cv2.fillConvexPoly(cls, q, class_roof, cv2.LINE_8, SHIFT)
@@ -334,4 +397,4 @@ def draw_building(
             if sh is not None:
                 cv2.fillConvexPoly(img, sh - off, shadow_rgb, cv2.LINE_8, SHIFT)
             cv2.fillConvexPoly(img, sides - off, side_rgb, cv2.LINE_8, SHIFT)
-            cv2.fillConvexPoly(img, top - off, _c(top_rgb), cv2.LINE_8, SHIFT)
+            cv2.fillConvexPoly(img, top - off, top_rgb, cv2.LINE_8, SHIFT)

@@ -111,6 +111,10 @@ class Layout:
 def _shape_points(kind: str, w: float, d: float, rng) -> Tuple[List[List[Tuple[float, float]]], List[Rect]]:
     """Rings (exterior first, holes after; lists of (x, y), centred) and solid parts (axis-aligned
     rects) of a footprint shape of size ``w`` x ``d``."""
+    if kind == "rect":  # the most common shape: centred directly
+        hw, hd = w / 2, d / 2
+        x0, y0, x1, y1 = 0 - hw, 0 - hd, w - hw, d - hd
+        return [[(x0, y0), (x1, y0), (x1, y1), (x0, y1)]], [(x0, y0, x1, y1)]
     if kind == "L":
         t1 = d * rng.uniform(0.35, 0.6)
         t2 = w * rng.uniform(0.35, 0.6)
@@ -456,6 +460,8 @@ def generate_layout(
 
     buildings: List[LayoutBuilding] = []
     trees: List[Trees] = []
+    gable_dirs: Dict[Tuple[float, float, float], List[np.ndarray]] = {}
+    reaches: Dict[float, Rect] = {}
     for i in range(len(xs) - 1):
         for j in range(len(ys) - 1):
             bx0 = xs[i] + wx[i] / 2 + sidewalk
@@ -490,7 +496,9 @@ def generate_layout(
             cut_x = _split(bx1 - bx0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + bx0
             cut_y = _split(by1 - by0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + by0
             lot_boxes: List[Rect] = []
-            reach = keep(p.height_m[1])
+            reach = reaches.get(p.height_m[1]) or reaches.setdefault(p.height_m[1], keep(p.height_m[1]))
+            pending: List[_Pending] = []
+            block_pts: List[Tuple[float, float]] = []  # grid-frame points of the block's buildings
             for a in range(len(cut_x) - 1):
                 for b in range(len(cut_y) - 1):
                     lot = (cut_x[a], cut_y[b], cut_x[a + 1], cut_y[b + 1])
@@ -499,13 +507,15 @@ def generate_layout(
                     ):
                         continue
                     made = _lot_building(
-                        fast, lot, p, bstyle, px, palette, rot, to_world, len(buildings), detail
+                        fast, lot, p, bstyle, px, palette, rot, block_pts, len(buildings), detail, gable_dirs
                     )
                     if made is None:
                         continue
-                    bld, lbox = made
-                    lot_boxes.append(lbox)
-                    buildings.append(bld)
+                    lot_boxes.append(made[1])
+                    buildings.append(made[0].building)
+                    pending.append(made[0])
+            if pending:
+                _place(pending, to_world(np.asarray(block_pts, dtype=np.float64)))
             if detail and p.trees > 0:
                 trees.append(
                     _scatter_trees(rng, (bx0, by0, bx1, by1), lot_boxes, p.trees, px, palette, to_world)
@@ -520,6 +530,7 @@ def generate_layout(
 
 
 _SHAPE_CUM = {name: _cum(list(p.shapes.values())) for name, p in STYLE_PARAMS.items()}
+_SHAPE_NAMES = {name: list(p.shapes) for name, p in STYLE_PARAMS.items()}
 
 
 def _rect_touches(
@@ -539,17 +550,22 @@ def _lot_building(
     px: float,
     palette: Palette,
     rot: np.ndarray,
-    to_world,
+    pts: List[Tuple[float, float]],
     next_id: int,
     detail: bool,
-) -> Optional[Tuple[LayoutBuilding, Rect]]:
+    gable_dirs: Dict[Tuple[float, float, float], List[np.ndarray]],
+) -> Optional[Tuple[_Pending, Rect]]:
+    """A building in ``lot`` (grid frame) with its lot-frame box, or ``None`` where none fits.
+
+    Its points in the grid frame (rings, gable ridge and planes, rooftop boxes) are appended to
+    ``pts``; :func:`_place` later sets its scene-px geometry from their transform. ``gable_dirs``
+    caches the scene-px directions of gable planes per lot-frame rotation."""
     setback = rng.uniform(1.0, 3.0) * px
     lw = lot[2] - lot[0] - 2 * setback
     lh = lot[3] - lot[1] - 2 * setback
     if lw < 4 * px or lh < 4 * px or lw < 5 or lh < 5:
         return None
-    names = list(p.shapes)
-    kind = names[_pick(rng, _SHAPE_CUM[style])]
+    kind = _SHAPE_NAMES[style][_pick(rng, _SHAPE_CUM[style])]
     if kind in ("U", "courtyard") and min(lw, lh) < 24 * px:
         kind = "rect"
     w = lw * rng.uniform(*p.fill)
@@ -579,9 +595,6 @@ def _lot_building(
     ox = lot[0] + setback - lo_x + rng.uniform(0.0, max(0.0, lw - (hi_x - lo_x)))
     oy = lot[1] + setback - lo_y + rng.uniform(0.0, max(0.0, lh - (hi_y - lo_y)))
     lbox = (ox + lo_x, oy + lo_y, ox + hi_x, oy + hi_y)
-
-    def place(pts) -> List[Tuple[float, float]]:  # local (scaled) -> lot frame
-        return [(ca * x - sa * y + ox, sa * x + ca * y + oy) for x, y in pts]
 
     height = _height(rng, p)
     if kind in ("U", "courtyard", "T", "L"):
@@ -627,60 +640,80 @@ def _lot_building(
     box_props: List[Tuple[float, float]] = []
     if detail and roof_type == "flat":
         n_box = int(rng.poisson(min(12.0, 0.004 * w * d / (px * px) + 0.6)))
+        uniform, n_parts = rng.uniform, len(parts)
         for _ in range(n_box):
-            part = parts[rng.integers(len(parts))]
-            bw = rng.uniform(1.0, 4.0) * px
-            bd = rng.uniform(1.0, 4.0) * px
+            part = parts[rng.integers(n_parts)]
+            bw = uniform(1.0, 4.0) * px
+            bd = uniform(1.0, 4.0) * px
             if min(bw, bd) < 2.0 or part[2] - part[0] < bw + 2 * px or part[3] - part[1] < bd + 2 * px:
                 continue  # too small to see, or no room
-            x = rng.uniform(part[0] + px + bw / 2, part[2] - px - bw / 2)
-            y = rng.uniform(part[1] + px + bd / 2, part[3] - px - bd / 2)
+            x = uniform(part[0] + px + bw / 2, part[2] - px - bw / 2)
+            y = uniform(part[1] + px + bd / 2, part[3] - px - bd / 2)
             boxes.append((x - bw / 2, y - bd / 2, x + bw / 2, y + bd / 2))
-            box_props.append((float(rng.uniform(0.8, 3.0)), float(rng.uniform(0.75, 1.3))))
+            box_props.append((float(uniform(0.8, 3.0)), float(uniform(0.75, 1.3))))
     floor_m = float(rng.uniform(2.9, 4.0))
-    # one transform to scene px for all points of the building
-    pts: List[Tuple[float, float]] = []  # the rings are rotated already: translate only
+    # the rings are rotated already: translate only
+    n0 = len(pts)
     for ring in rings:
-        pts.extend((x + ox, y + oy) for x, y in ring)
-    local = list(extra)  # gable lines and rooftop boxes are in the unrotated local frame
+        pts.extend([(x + ox, y + oy) for x, y in ring])
+    # gable lines and rooftop boxes are in the unrotated local frame
+    local = list(extra)
     for x0, y0, x1, y1 in boxes:
         local.extend(((x0, y0), (x1, y0), (x1, y1), (x0, y1)))
-    pts.extend(place(local))
-    world = to_world(np.asarray(pts, dtype=np.float64))
-    k = 0
-    world_rings = []
-    for ring in rings:
-        world_rings.append(world[k : k + len(ring)])
-        k += len(ring)
-    ridge = planes = None
+    pts.extend([(ca * x - sa * y + ox, sa * x + ca * y + oy) for x, y in local])
+    dirs_px: List[np.ndarray] = []
     if extra:
-        ridge = world[k : k + 2]
-        lin = rot @ np.array([[ca, -sa], [sa, ca]])
-        planes = [
-            (world[k + 2 : k + 6], lin @ np.asarray(dirs[0])),
-            (world[k + 6 : k + 10], lin @ np.asarray(dirs[1])),
-        ]
-        k += 10
-    clutter = []
-    for hb, tone in box_props:
-        clutter.append(Box3D(world[k : k + 4], hb, tone))
-        k += 4
+        key = (ca, sa, dirs[0][0])
+        dirs_px = gable_dirs.get(key, [])
+        if not dirs_px:  # most buildings are at 0 or 90 degrees in their lot: computed once per layout
+            lin = rot @ np.array([[ca, -sa], [sa, ca]])
+            dirs_px = [lin @ np.asarray(dirs[0]), lin @ np.asarray(dirs[1])]
+            gable_dirs[key] = dirs_px
     bld = LayoutBuilding(
         id=next_id,
-        rings=world_rings,
+        rings=[],
         height_m=height,
         style=style,
         shape=kind,
         roof_type=roof_type,
-        ridge_axis=ridge,
-        gable_planes=planes,
+        ridge_axis=None,
         roof_rgb=roof_rgb,
         facade_rgb=facade,
-        clutter=clutter,
         floor_m=floor_m,
         glass=glass,
     )
-    return bld, lbox
+    return _Pending(bld, n0, [len(r) for r in rings], dirs_px, box_props), lbox
+
+
+@dataclass
+class _Pending:
+    """A building whose scene-px geometry is still to be set from its block's transformed points."""
+
+    building: LayoutBuilding
+    start: int  # first point of the building in the block's point list
+    ring_lens: List[int]
+    plane_dirs: List[np.ndarray]  # gable roofs: outward direction of each plane (scene px)
+    box_props: List[Tuple[float, float]]  # rooftop boxes: (height m, tone)
+
+
+def _place(pending: List[_Pending], world: np.ndarray) -> None:
+    """Set rings, gable ridge / planes and rooftop boxes of ``pending`` from ``world`` [N, 2] (scene px),
+    the transformed points of their block (per building: rings, ridge (2) + planes (2 x 4), boxes (4 each))."""
+    for q in pending:
+        bld, k = q.building, q.start
+        for n in q.ring_lens:
+            bld.rings.append(world[k : k + n])
+            k += n
+        if q.plane_dirs:
+            bld.ridge_axis = world[k : k + 2]
+            bld.gable_planes = [
+                (world[k + 2 : k + 6], q.plane_dirs[0]),
+                (world[k + 6 : k + 10], q.plane_dirs[1]),
+            ]
+            k += 10
+        for hb, tone in q.box_props:
+            bld.clutter.append(Box3D(world[k : k + 4], hb, tone))
+            k += 4
 
 
 def _scatter_trees(

@@ -7,7 +7,7 @@ interpolated bilinearly with ``cv2.resize`` on an aligned crop (exact, fast).
 
 from __future__ import annotations
 
-from typing import Sequence, Tuple
+from typing import Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -31,11 +31,15 @@ def _hash01(ix: np.ndarray, iy: np.ndarray, key: int) -> np.ndarray:
     return ((x >> np.uint64(40)).astype(np.float64) / float(1 << 24)).astype(np.float32)
 
 
-def value_noise(window: Tuple[int, int, int, int], cell_px: int, key: int) -> np.ndarray:
+def value_noise(
+    window: Tuple[int, int, int, int], cell_px: int, key: int, scratch: Optional[np.ndarray] = None
+) -> np.ndarray:
     """Bilinear value noise in [0, 1), float32 ``[h, w]``, for ``window = (row0, col0, h, w)``.
 
     The lattice point ``(i, j)`` sits at global pixel coordinates ``(i * cell_px, j * cell_px)``; a
     pixel's value is interpolated at its centre. ``cell_px`` is rounded up to an even number.
+    ``scratch``: optional C-contiguous float32 buffer for the upsampled lattice (used where it is large
+    enough); the result is then a view into it.
     """
     r0, c0, h, w = (int(v) for v in window)
     s = max(2, int(cell_px) + (int(cell_px) & 1))
@@ -48,7 +52,15 @@ def value_noise(window: Tuple[int, int, int, int], cell_px: int, key: int) -> np
     ny = (r0 + h + half) // s - ky0 + 2
     ix, iy = np.meshgrid(np.arange(kx0, kx0 + nx), np.arange(ky0, ky0 + ny))
     lattice = _hash01(ix, iy, key)
-    up = cv2.resize(lattice, (nx * s, ny * s), interpolation=cv2.INTER_LINEAR)
+    dst = None
+    if (
+        scratch is not None
+        and scratch.dtype == np.float32
+        and scratch.flags.c_contiguous
+        and scratch.size >= nx * s * ny * s
+    ):
+        dst = scratch.reshape(-1)[: nx * s * ny * s].reshape(ny * s, nx * s)
+    up = cv2.resize(lattice, (nx * s, ny * s), dst=dst, interpolation=cv2.INTER_LINEAR)
     ox = c0 - s * kx0 + half
     oy = r0 - s * ky0 + half
     return up[oy : oy + h, ox : ox + w]
@@ -60,15 +72,27 @@ def fractal_noise(
     key: int,
     octaves: int = 3,
     weights: Sequence[float] = (),
+    scratch: Optional[np.ndarray] = None,
+    out: Optional[np.ndarray] = None,
+    tmp: Optional[np.ndarray] = None,
 ) -> np.ndarray:
-    """Sum of value-noise octaves (cell sizes halving), normalised to roughly [0, 1], float32."""
+    """Sum of value-noise octaves (cell sizes halving), normalised to roughly [0, 1], float32.
+
+    Optional buffers: ``scratch`` (float32, any size) for the upsampled octaves (see
+    :func:`value_noise`), ``out`` for the result and ``tmp`` for a weighted octave (float32 ``[h, w]``);
+    otherwise new arrays."""
     ws = list(weights) or [0.5**i for i in range(octaves)]
-    out = None
+    acc: Optional[np.ndarray] = None
     total = 0.0
-    for i, wgt in enumerate(ws):
+    for i, wgt in enumerate(ws):  # in place: the same float32 operations, fewer full-size buffers
         cell = max(2, int(round(cell_px / (2**i))))
-        n = value_noise(window, cell, key * 7919 + i)
-        out = n * wgt if out is None else out + n * wgt
+        n = value_noise(window, cell, key * 7919 + i, scratch)
+        if acc is None:
+            acc = np.multiply(n, wgt, out=out)
+        else:
+            tmp = np.multiply(n, wgt, out=tmp)
+            acc += tmp
         total += wgt
-    assert out is not None
-    return out / np.float32(total)
+    assert acc is not None
+    acc /= np.float32(total)
+    return acc

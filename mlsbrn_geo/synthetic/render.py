@@ -346,10 +346,9 @@ def _noise_pool() -> np.ndarray:
     return _POOL[0]
 
 
-def _pool_noise(shape: Tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
-    """Standard normal noise of ``shape`` from seeded slices of the pool."""
+def _pool_parts(n: int, rng: np.random.Generator) -> List[np.ndarray]:
+    """``n`` standard normal values as consecutive seeded slices of the pool (each at most half of it)."""
     pool = _noise_pool()
-    n = int(np.prod(shape))
     parts = []
     left = n
     while left > 0:
@@ -357,6 +356,12 @@ def _pool_noise(shape: Tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
         off = int(rng.integers(0, _POOL_SIZE - k))
         parts.append(pool[off : off + k])
         left -= k
+    return parts
+
+
+def _pool_noise(shape: Tuple[int, ...], rng: np.random.Generator) -> np.ndarray:
+    """Standard normal noise of ``shape`` from seeded slices of the pool."""
+    parts = _pool_parts(int(np.prod(shape)), rng)
     flat = parts[0] if len(parts) == 1 else np.concatenate(parts)
     return flat.reshape(shape)
 
@@ -394,8 +399,9 @@ class _Canvas:
                 cv2.fillPoly(self.ids, pts, int(bid), cv2.LINE_8, shift=_SHIFT)
 
 
-def _gray3(a: np.ndarray) -> np.ndarray:
-    return cv2.cvtColor(a, cv2.COLOR_GRAY2BGR)
+def _gray3(a: np.ndarray, dst: Optional[np.ndarray] = None) -> np.ndarray:
+    """A one-band float image repeated into 3 bands (into ``dst`` where given)."""
+    return cv2.cvtColor(a, cv2.COLOR_GRAY2BGR, dst=dst)
 
 
 # -------------------------------------------------------------------------------------------------
@@ -423,13 +429,18 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     amb = np.asarray(look.ambient_rgb, dtype=np.float64)
     gl = amb + (1.0 - amb) * model.sun_light()
     soil = np.asarray(look.soil_rgb) * gl
+    # scratch buffers for the full-size steps below: an image and two planes (noise fields)
+    spare = np.empty_like(cv_.img)
+    plane, plane_tmp = np.empty((2, cv_.h, cv_.w), dtype=np.float32)
     if spec.clean:
         cv_.img[:] = soil.astype(np.float32)
     else:
-        veg = fractal_noise(win, 40.0 / gsd, key + 1, 2)
-        veg = np.clip((veg - np.float32((1.0 - look.vegetation) * 0.7)) * np.float32(3.0), 0.0, 1.0)
+        veg = fractal_noise(win, 40.0 / gsd, key + 1, 2, scratch=spare, out=plane, tmp=plane_tmp)
+        veg -= np.float32((1.0 - look.vegetation) * 0.7)
+        veg *= np.float32(3.0)
+        np.clip(veg, 0.0, 1.0, out=veg)
         diff = np.asarray(look.grass_rgb) * gl - soil
-        cv2.multiply(_gray3(veg), tuple(float(v) for v in diff) + (0.0,), dst=cv_.img)
+        cv2.multiply(_gray3(veg, spare), tuple(float(v) for v in diff) + (0.0,), dst=cv_.img)
         cv2.add(cv_.img, tuple(float(v) for v in soil) + (0.0,), dst=cv_.img)
     for p in model.layout.patches:
         cls = CLASS_ROAD if p.kind in ("road", "sidewalk", "parking") else CLASS_GROUND
@@ -437,7 +448,7 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     cars = model.layout.cars
     if len(cars.quads):
         cq = cv_.fx(cars.quads.reshape(-1, 2)).reshape(-1, 4, 2)
-        for q, rgb in zip(cq, cars.rgb * gl):
+        for q, rgb in zip(cq, (cars.rgb * gl).tolist()):
             cv_.fill_fx([q], rgb, CLASS_CAR, 0, convex=True)
 
     # cast shadows on the ground (sky light only), from buildings and trees
@@ -450,10 +461,11 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     for bd in draws:
         draw_shadow(shadow, bd, off)
     trees = _trees_in(model, win)
-    for c, r in zip(cv_.fx(trees.xy + sh_vec * trees.height_m[:, None] * 0.6), trees.radius_px):
-        cv2.circle(shadow, (int(c[0]), int(c[1])), int(round(r * _ONE)), 255, -1, cv2.LINE_8, _SHIFT)
+    radii = np.rint(trees.radius_px * _ONE).astype(np.int64).tolist()  # fixed point (round half to even)
+    for c, rr in zip(cv_.fx(trees.xy + sh_vec * trees.height_m[:, None] * 0.6).tolist(), radii):
+        cv2.circle(shadow, (c[0], c[1]), rr, 255, -1, cv2.LINE_8, _SHIFT)
     gain = amb / gl  # shadowed ground keeps the sky light only
-    dark = cv2.multiply(cv_.img, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0))
+    dark = cv2.multiply(cv_.img, (float(gain[0]), float(gain[1]), float(gain[2]), 0.0), dst=spare)
     cv2.copyTo(dark, shadow, cv_.img)
     if buffers:
         cv_.cls[shadow > 0] = CLASS_SHADOW
@@ -463,18 +475,16 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     sun_px = -sh_vec / (np.hypot(*sh_vec) + 1e-12)
     if len(trees.xy):
         crown = trees.xy + per_m * trees.height_m[:, None] * 0.8
-        cc_all = cv_.fx(crown)
-        hi_all = cv_.fx(crown + sun_px * trees.radius_px[:, None] * 0.3)
+        cc_all = cv_.fx(crown).tolist()
+        hi_all = cv_.fx(crown + sun_px * trees.radius_px[:, None] * 0.3).tolist()
         rgbs = trees.rgb * gl
-        for cc, hc, r, rgb in zip(cc_all, hi_all, trees.radius_px, rgbs):
-            rr = int(round(r * _ONE))
-            cv2.circle(cv_.img, (int(cc[0]), int(cc[1])), rr, _c3(rgb * 0.8), -1, cv2.LINE_8, _SHIFT)
-            cv2.circle(
-                cv_.img, (int(hc[0]), int(hc[1])), int(rr * 0.6), _c3(rgb * 1.15), -1, cv2.LINE_8, _SHIFT
-            )
+        crowns = zip(cc_all, hi_all, radii, (rgbs * 0.8).tolist(), (rgbs * 1.15).tolist())
+        for (cx, cy), (hx, hy), rr, rgb_crown, rgb_lit in crowns:
+            cv2.circle(cv_.img, (cx, cy), rr, tuple(rgb_crown), -1, cv2.LINE_8, _SHIFT)
+            cv2.circle(cv_.img, (hx, hy), int(rr * 0.6), tuple(rgb_lit), -1, cv2.LINE_8, _SHIFT)
             if buffers:
-                cv2.circle(cv_.cls, (int(cc[0]), int(cc[1])), rr, CLASS_TREE, -1, cv2.LINE_8, _SHIFT)
-                cv2.circle(cv_.ids, (int(cc[0]), int(cc[1])), rr, 0, -1, cv2.LINE_8, _SHIFT)
+                cv2.circle(cv_.cls, (cx, cy), rr, CLASS_TREE, -1, cv2.LINE_8, _SHIFT)
+                cv2.circle(cv_.ids, (cx, cy), rr, 0, -1, cv2.LINE_8, _SHIFT)
 
     # buildings, far from the sensor first, then the shadows taller buildings cast on lower roofs
     for i, bd in zip(sel, draws):
@@ -484,21 +494,30 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
     # surface texture and grain (one multiplicative field), optics blur
     img = cv_.img
     if look.texture_amp > 0 or look.grain_amp > 0:
-        f = fractal_noise(win, 6.0 / gsd, key + 2, 2)
-        f = f * np.float32(2.0 * look.texture_amp) + np.float32(1.0 - look.texture_amp)
+        f = fractal_noise(win, 6.0 / gsd, key + 2, 2, scratch=spare, out=plane, tmp=plane_tmp)
+        f *= np.float32(2.0 * look.texture_amp)
+        f += np.float32(1.0 - look.texture_amp)
         if look.grain_amp > 0:
-            f += _pool_noise(f.shape, rng) * np.float32(look.grain_amp)
-        cv2.multiply(img, _gray3(f), dst=img)
+            f += np.multiply(_pool_noise(f.shape, rng), np.float32(look.grain_amp), out=plane_tmp)
+        cv2.multiply(img, _gray3(f, spare), dst=img)
+    free = spare  # the full-size buffer not holding the image
     if look.blur_sigma_px > 0:
-        img = cv2.GaussianBlur(img, (0, 0), look.blur_sigma_px, borderType=cv2.BORDER_REFLECT)
+        img = cv2.GaussianBlur(img, (0, 0), look.blur_sigma_px, dst=spare, borderType=cv2.BORDER_REFLECT)
+        free = cv_.img
     img = img[pad : pad + h, pad : pad + w]
 
     # sensor: exposure, colour cast, haze, bands, noise, gamma, quantisation
-    img = _apply_look_linear(img, look, spec.bands)
+    img = _apply_look_linear(img, look, spec.bands, scratch=free)
     if look.noise_dn > 0:
-        flat = img.reshape(img.shape[0], -1)
-        cv2.scaleAdd(_pool_noise(flat.shape, rng), look.noise_dn / 255.0, flat, dst=flat)
-    out = _quantise(img, look.gamma, spec.dtype)
+        # per pool slice (no concatenated copy); the slices are multiples of 16 values long but the
+        # last, so every value takes the same (SIMD or scalar) path of scaleAdd as in one call
+        flat = img.reshape(-1)
+        a = 0
+        for part in _pool_parts(flat.size, rng):
+            dst = flat[a : a + len(part)]
+            cv2.scaleAdd(part, look.noise_dn / 255.0, dst, dst=dst)
+            a += len(part)
+    out = _quantise(img, look.gamma, spec.dtype, overwrite=True)
     cls = ids = None
     if buffers:
         cls = cv_.cls[pad : pad + h, pad : pad + w].copy()
@@ -509,8 +528,13 @@ def render_window(model: SceneModel, window: Window, buffers: bool = False):
 _LUT_SIZE = 4096
 
 
-def _apply_look_linear(lin: np.ndarray, look: Look, bands: str) -> np.ndarray:
-    """Exposure, colour cast and haze (and the panchromatic band sum), as one per-pixel affine map."""
+def _apply_look_linear(
+    lin: np.ndarray, look: Look, bands: str, scratch: Optional[np.ndarray] = None
+) -> np.ndarray:
+    """Exposure, colour cast and haze (and the panchromatic band sum), as one per-pixel affine map.
+
+    ``scratch``: optional C-contiguous float32 buffer (not overlapping ``lin``) that an ``[H, W, 3]``
+    input's result is written to where it is large enough (the result is then a view into it)."""
     gain = np.asarray(look.cast_rgb) * look.exposure * (1.0 - look.haze)
     haze = np.asarray(look.haze_rgb) * look.haze
     if bands == "pan":
@@ -521,22 +545,34 @@ def _apply_look_linear(lin: np.ndarray, look: Look, bands: str) -> np.ndarray:
     lin = np.asarray(lin, dtype=np.float32)
     shape = lin.shape
     x = lin.reshape(-1, 1, 3) if lin.ndim != 3 else lin
-    out = cv2.transform(x, mat.astype(np.float32))
+    dst = None
+    n_out = x.shape[0] * x.shape[1] * mat.shape[0]
+    if (
+        scratch is not None
+        and lin.ndim == 3
+        and scratch.dtype == np.float32
+        and scratch.flags.c_contiguous
+        and scratch.size >= n_out
+    ):
+        dst = scratch.reshape(-1)[:n_out].reshape(x.shape[:2] + ((mat.shape[0],) if mat.shape[0] > 1 else ()))
+    out = cv2.transform(x, mat.astype(np.float32), dst=dst)
     if out.ndim == 2:
         out = out[..., None]
     return out.reshape(shape[:-1] + (out.shape[-1],))
 
 
-def _quantise(lin: np.ndarray, gamma: float, dtype: str) -> np.ndarray:
+def _quantise(lin: np.ndarray, gamma: float, dtype: str, overwrite: bool = False) -> np.ndarray:
     """Linear values ``[..., C]`` (about 0..1) -> display DN through a gamma curve, in ``dtype``.
 
     uint8: rounded to 8 bits, then an 8-bit gamma table; uint16: 4096 linear levels, gamma, 0..2047.
+    ``overwrite``: a contiguous float32 ``lin`` may be used as scratch (its values are lost).
     """
     shape = lin.shape
     flat = np.ascontiguousarray(lin, dtype=np.float32).reshape(shape[0] if lin.ndim > 1 else 1, -1)
     if dtype == "uint8":
         table = np.round(np.linspace(0.0, 1.0, 256) ** (1.0 / gamma) * 255.0).astype(np.uint8)
-        q = cv2.convertScaleAbs(cv2.max(flat, 0.0), alpha=255.0)  # rounds and saturates
+        pos = cv2.max(flat, 0.0, dst=flat if overwrite else None)
+        q = cv2.convertScaleAbs(pos, alpha=255.0)  # rounds and saturates
         return cv2.LUT(q, table).reshape(shape)
     table16 = np.round(np.linspace(0.0, 1.0, _LUT_SIZE) ** (1.0 / gamma) * UINT16_MAX_VALUE).astype(np.uint16)
     idx = flat * np.float32(_LUT_SIZE - 1)
@@ -628,7 +664,3 @@ def _trees_in(model: SceneModel, win: Window):
     reach = t.radius_px + t.height_m * grow + 2
     x, y = t.xy[:, 0], t.xy[:, 1]
     return t.subset((x > c0 - reach) & (x < c0 + w + reach) & (y > r0 - reach) & (y < r0 + h + reach))
-
-
-def _c3(rgb) -> Tuple[float, float, float]:
-    return (float(rgb[0]), float(rgb[1]), float(rgb[2]))

@@ -84,18 +84,26 @@ class Scene:
         return self.spec.shape[1]
 
 
-def _polygons(rings_per_building: List[List[np.ndarray]]) -> List[Polygon]:
-    """Shapely polygons, built vectorised for the hole-less majority."""
+def _polygons(
+    rings_per_building: List[List[np.ndarray]], shift: Optional[np.ndarray] = None
+) -> List[Polygon]:
+    """Shapely polygons of buildings' rings, translated by ``shift[k]`` (px) where given; built
+    vectorised for the hole-less majority."""
     out: List[Optional[Polygon]] = [None] * len(rings_per_building)
     simple = [k for k, rr in enumerate(rings_per_building) if len(rr) == 1]
     if simple:
         exts = [rings_per_building[k][0] for k in simple]
-        idx = np.repeat(np.arange(len(exts)), [len(e) for e in exts])
-        shells = shapely.linearrings(np.concatenate(exts), indices=idx)
+        lens = [len(e) for e in exts]
+        coords = np.concatenate(exts)
+        if shift is not None:
+            coords = coords + np.repeat(shift[simple], lens, axis=0)
+        shells = shapely.linearrings(coords, indices=np.repeat(np.arange(len(exts)), lens))
         for k, poly in zip(simple, shapely.polygons(shells)):
             out[k] = poly
     for k, rr in enumerate(rings_per_building):
         if len(rr) > 1:
+            if shift is not None:
+                rr = [r + shift[k] for r in rr]
             out[k] = Polygon(rr[0], rr[1:])
     return out  # type: ignore[return-value]
 
@@ -118,25 +126,26 @@ def collect_truth(model: SceneModel) -> List[BuildingTruth]:
     if not len(keep):
         return []
     kept = [blds[i] for i in keep]
-    lin = np.array([model.horizontal_rgb(b.roof_rgb) for b in kept]).reshape(-1, 3)
+    lin = model.horizontal_rgb(np.array([b.roof_rgb for b in kept], dtype=np.float64).reshape(-1, 3))
     disp = model.to_display(lin)
-    foots = _polygons([b.rings for b in kept])
+    nan_rgb = tuple(float(c) for c in np.full(disp.shape[-1], np.nan))
+    rings = [b.rings for b in kept]
+    foots = _polygons(rings)
     # the roof is the footprint translated by the offset (the same float additions as the renderer)
-    roofs = _polygons([[r + v[i] for r in b.rings] for i, b in zip(keep, kept)])
+    roofs = _polygons(rings, v[keep])
     out: List[BuildingTruth] = []
-    for k, (i, b) in enumerate(zip(keep, kept)):
-        vi = v[i]
-        fb = (float(fmin[i, 0]), float(fmin[i, 1]), float(fmax[i, 0]), float(fmax[i, 1]))
-        rb = (fb[0] + float(vi[0]), fb[1] + float(vi[1]), fb[2] + float(vi[0]), fb[3] + float(vi[1]))
+    rows = zip(kept, foots, roofs, fmin[keep].tolist(), fmax[keep].tolist(), v[keep].tolist(), disp.tolist())
+    for b, foot, roof, (x0, y0), (x1, y1), (vx, vy), rgb in rows:
+        fb = (x0, y0, x1, y1)
+        rb = (x0 + vx, y0 + vy, x1 + vx, y1 + vy)
         bb = (min(fb[0], rb[0]), min(fb[1], rb[1]), max(fb[2], rb[2]), max(fb[3], rb[3]))
         truncated = bb[0] < 0 or bb[1] < 0 or bb[2] > w_img or bb[3] > h_img
-        rgb = disp[k] if b.roof_type == "flat" else np.full(disp.shape[-1], np.nan)
         out.append(
             BuildingTruth(
                 id=b.id,
-                footprint=foots[k],
-                roof=roofs[k],
-                offset_px=(float(vi[0]), float(vi[1])),
+                footprint=foot,
+                roof=roof,
+                offset_px=(vx, vy),
                 height_m=float(b.height_m),
                 building_bbox=bb,
                 footprint_bbox=fb,
@@ -145,7 +154,7 @@ def collect_truth(model: SceneModel) -> List[BuildingTruth]:
                 style=b.style,
                 shape=b.shape,
                 roof_type=b.roof_type,
-                roof_rgb=tuple(float(c) for c in np.ravel(rgb)),
+                roof_rgb=tuple(rgb) if b.roof_type == "flat" else nan_rgb,
             )
         )
     return out
