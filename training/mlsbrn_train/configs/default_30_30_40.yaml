@@ -36,9 +36,14 @@ data:
   default_gsd_m: 0.5
   augment:
     scale_jitter: [0.85, 1.2]
+# Schedule: lr 0.01 at batch 2 (4x the paper's 0.01 per 8 images) killed the RPN and box heads at step ~220
+# of the first run (all ReLUs dead, one score for every proposal). 0.005 with a 300-step warm-up and a
+# gradient clip of 20 trains; side by side for 1000 steps it beat AdamW at 2e-4 (held-out strict F1 0.26
+# vs 0.00 at score 0.4).
 schedule:
-  steps: 3000
+  steps: 6000
   batch_size: 2
-  lr: 0.01
-  warmup_iters: 200
+  lr: 0.005
+  warmup_iters: 300
+  grad_clip: 20.0
   milestones: [0.75, 0.92]
