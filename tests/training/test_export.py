@@ -167,3 +167,23 @@ def test_export_at_a_larger_tile_than_training(trained, tmp_path):
     assert d.max() <= TOL["boxes"]
     with pytest.raises(ValueError, match="multiple of 32"):
         export_model(model, cfg, tmp_path / "bad.onnx", tile_size=200)
+
+
+def test_checkpoint_at_a_larger_tile_evaluates_like_its_export(trained, tmp_path):
+    from mlsbrn_train.evaluate import TorchPredictor, evaluate_model
+
+    model, cfg, path, _meta = trained
+    ckpt = path.parent / "last.pt"
+    big = tmp_path / "big.onnx"
+    export_model(model, cfg, big, tile_size=256)
+    pred = TorchPredictor(ckpt, tile_size=256)
+    assert (
+        pred.tile_size == 256 and pred.model.roi_heads.detections_per_img == 4 * cfg.model.detections_per_img
+    )
+    kw = dict(n_synthetic=2, progress=False, styles=("suburb", "mixed"), off_nadir_deg=(5.0, 40.0))
+    a = evaluate_model(ckpt, tile_size=256, **kw)
+    b = evaluate_model(big, **kw)
+    assert "off-nadir 5-40 deg" in a["data"] and "suburb,mixed" in a["data"]
+    for proto in ("strict", "reference"):
+        assert {k: a[proto][k] for k in ("tp", "fp", "fn")} == {k: b[proto][k] for k in ("tp", "fp", "fn")}
+    assert a["strict"]["tp"] + a["strict"]["fn"] > 0  # the split has buildings

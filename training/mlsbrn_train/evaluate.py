@@ -12,7 +12,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from typing import Dict, List, Optional, Sequence
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -89,16 +89,19 @@ def footprints_from_outputs(
 class TorchPredictor:
     """Checkpoint -> contract outputs (numpy) for one image ``[H, W, 3]`` uint8."""
 
-    def __init__(self, ckpt, device: str = "cpu") -> None:
+    def __init__(self, ckpt, device: str = "cpu", tile_size: Optional[int] = None) -> None:
         import torch
 
+        from .export import scale_limits_to_tile
         from .train import load_model
 
         self.torch = torch
         self.model = load_model(ckpt, device)
         self.device = device
         cfg = self.model.cfg_full  # type: ignore[attr-defined]
-        self.tile_size = cfg.data.tile_size
+        self.tile_size = int(tile_size or cfg.data.tile_size)
+        # a larger tile than the training tile gets the per-tile limits an export at that tile would have
+        scale_limits_to_tile(self.model, (self.tile_size / cfg.data.tile_size) ** 2)
         self.gsd_m = self.model.gsd_m
         self.modules = cfg.model.modules()
 
@@ -126,11 +129,12 @@ class OnnxPredictor:
         return dict(zip(OUTPUT_NAMES, res))
 
 
-def load_predictor(path, device: str = "cpu"):
+def load_predictor(path, device: str = "cpu", tile_size: Optional[int] = None):
+    """A checkpoint (``.pt``, run at ``tile_size``, default its training tile) or an exported ``.onnx``."""
     p = Path(path)
     if not p.is_file():
         raise InputError(f"model {p} not found; pass a checkpoint (.pt) or an exported model (.onnx)")
-    return OnnxPredictor(p) if p.suffix == ".onnx" else TorchPredictor(p, device)
+    return OnnxPredictor(p) if p.suffix == ".onnx" else TorchPredictor(p, device, tile_size)
 
 
 def evaluate_samples(
@@ -201,13 +205,18 @@ def evaluate_model(
     overwrite: bool = False,
     progress: bool = True,
     styles: Sequence[str] = ("suburb", "midrise"),
+    off_nadir_deg: Tuple[float, float] = (10.0, 35.0),
 ) -> Dict[str, object]:
-    """Evaluate on a COCO file (``data``) or on ``n_synthetic`` generated test scenes (seed ``seed``)."""
+    """Evaluate on a COCO file (``data``) or on ``n_synthetic`` generated test scenes (seed ``seed``).
+
+    ``tile_size`` is the synthetic scene side (px) and, for a checkpoint, the tile it runs at; an ONNX
+    model runs at its exported tile (smaller scenes are padded).
+    """
     if json_out:
         from mlsbrn_geo.io_atomic import check_writable
 
         check_writable(json_out, overwrite)
-    pred = load_predictor(model_path, device)
+    pred = load_predictor(model_path, device, tile_size)
     if data:
         from .data.coco import CocoBuildings
 
@@ -217,9 +226,14 @@ def evaluate_model(
     else:
         from .data.synthetic import SyntheticSource
 
-        src = SyntheticSource(tile_size or pred.tile_size, seed, styles, gsd_m=pred.gsd_m)
+        src = SyntheticSource(
+            tile_size or pred.tile_size, seed, styles, gsd_m=pred.gsd_m, off_nadir_deg=off_nadir_deg
+        )
         samples = [src(i) for i in range(n_synthetic)]
-        source = f"synthetic test split (seed {seed}, {n_synthetic} images)"
+        source = (
+            f"synthetic test split (seed {seed}, {n_synthetic} images, styles {','.join(styles)}, "
+            f"off-nadir {off_nadir_deg[0]:g}-{off_nadir_deg[1]:g} deg)"
+        )
     summary = evaluate_samples(pred, samples, score_threshold, progress)
     summary["model"] = str(model_path)
     summary["data"] = source
