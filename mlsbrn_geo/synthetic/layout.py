@@ -205,13 +205,15 @@ _FACADE_FAMILIES = {
 def _jitter_rgb(
     rng: np.random.Generator, base: Tuple[float, float, float], amp: float
 ) -> Tuple[float, float, float]:
-    r = rng.random(4)
-    k = 0.8 + 0.4 * r[0]
+    r0, r1, r2, r3 = rng.random(4)
+    k = 0.8 + 0.4 * r0
     a = amp * 0.6
+    c0, c1, c2 = base[0] * k + a * (r1 - 0.5), base[1] * k + a * (r2 - 0.5), base[2] * k + a * (r3 - 0.5)
+    # clamped to [0.03, 0.97] (conditional expressions: no min / max calls)
     return (
-        min(0.97, max(0.03, base[0] * k + a * (r[1] - 0.5))),
-        min(0.97, max(0.03, base[1] * k + a * (r[2] - 0.5))),
-        min(0.97, max(0.03, base[2] * k + a * (r[3] - 0.5))),
+        c0 if 0.03 <= c0 <= 0.97 else (0.03 if c0 < 0.03 else 0.97),
+        c1 if 0.03 <= c1 <= 0.97 else (0.03 if c1 < 0.03 else 0.97),
+        c2 if 0.03 <= c2 <= 0.97 else (0.03 if c2 < 0.03 else 0.97),
     )
 
 
@@ -232,21 +234,26 @@ class FastUniform:
         self._n = self._chunk
 
     def random(self, n: Optional[int] = None):
+        i = self._i
         if n is None:
-            if self._i >= self._n:
+            if i >= self._n:
                 self._refill()
-            self._i += 1
-            return self._buf[self._i - 1]
-        if self._i + n > self._n:
+                i = 0
+            self._i = i + 1
+            return self._buf[i]
+        if i + n > self._n:  # a run of n never straddles two chunks
             self._refill()
-        self._i += n
-        return self._buf[self._i - n : self._i]
+            i = 0
+        self._i = i + n
+        return self._buf[i : i + n]
 
     def uniform(self, lo: float = 0.0, hi: float = 1.0) -> float:
-        if self._i >= self._n:
+        i = self._i
+        if i >= self._n:
             self._refill()
-        self._i += 1
-        return lo + (hi - lo) * self._buf[self._i - 1]
+            i = 0
+        self._i = i + 1
+        return lo + (hi - lo) * self._buf[i]
 
     def integers(self, n: int) -> int:
         return min(int(self.random() * n), n - 1)
@@ -497,15 +504,14 @@ def generate_layout(
             cut_y = _split(by1 - by0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + by0
             lot_boxes: List[Rect] = []
             reach = reaches.get(p.height_m[1]) or reaches.setdefault(p.height_m[1], keep(p.height_m[1]))
+            lot_touches = _lots_touch(cut_x, cut_y, r00, r01, r10, r11, cx, cy, reach)
             pending: List[_Pending] = []
             block_pts: List[Tuple[float, float]] = []  # grid-frame points of the block's buildings
             for a in range(len(cut_x) - 1):
                 for b in range(len(cut_y) - 1):
-                    lot = (cut_x[a], cut_y[b], cut_x[a + 1], cut_y[b + 1])
-                    if fast.random() > p.occupancy or not _rect_touches(
-                        lot, r00, r01, r10, r11, cx, cy, reach
-                    ):
+                    if fast.random() > p.occupancy or not lot_touches[a][b]:
                         continue
+                    lot = (cut_x[a], cut_y[b], cut_x[a + 1], cut_y[b + 1])
                     made = _lot_building(
                         fast, lot, p, bstyle, px, palette, rot, block_pts, len(buildings), detail, gable_dirs
                     )
@@ -533,13 +539,31 @@ _SHAPE_CUM = {name: _cum(list(p.shapes.values())) for name, p in STYLE_PARAMS.it
 _SHAPE_NAMES = {name: list(p.shapes) for name, p in STYLE_PARAMS.items()}
 
 
-def _rect_touches(
-    r: Rect, r00: float, r01: float, r10: float, r11: float, cx: float, cy: float, k: Rect
-) -> bool:
-    """Whether grid-frame rectangle ``r`` (rotated by [[r00, r01], [r10, r11]] about (cx, cy)) meets ``k``."""
-    xs = [r00 * x + r01 * y + cx for x, y in ((r[0], r[1]), (r[2], r[1]), (r[2], r[3]), (r[0], r[3]))]
-    ys = [r10 * x + r11 * y + cy for x, y in ((r[0], r[1]), (r[2], r[1]), (r[2], r[3]), (r[0], r[3]))]
-    return max(xs) >= k[0] and min(xs) <= k[2] and max(ys) >= k[1] and min(ys) <= k[3]
+def _lots_touch(
+    cut_x: np.ndarray,
+    cut_y: np.ndarray,
+    r00: float,
+    r01: float,
+    r10: float,
+    r11: float,
+    cx: float,
+    cy: float,
+    k: Rect,
+) -> List[List[bool]]:
+    """``[a][b]``: whether grid-frame lot ``[cut_x[a], cut_x[a + 1]] x [cut_y[b], cut_y[b + 1]]``, rotated
+    by [[r00, r01], [r10, r11]] about (cx, cy) to scene px, meets the rectangle ``k`` (all lots at once)."""
+    x0, x1 = cut_x[:-1, None], cut_x[1:, None]
+    y0, y1 = cut_y[None, :-1], cut_y[None, 1:]
+    corners = ((x0, y0), (x1, y0), (x1, y1), (x0, y1))
+    xs = [r00 * x + r01 * y + cx for x, y in corners]
+    ys = [r10 * x + r11 * y + cy for x, y in corners]
+    ok = (
+        (np.maximum(np.maximum(xs[0], xs[1]), np.maximum(xs[2], xs[3])) >= k[0])
+        & (np.minimum(np.minimum(xs[0], xs[1]), np.minimum(xs[2], xs[3])) <= k[2])
+        & (np.maximum(np.maximum(ys[0], ys[1]), np.maximum(ys[2], ys[3])) >= k[1])
+        & (np.minimum(np.minimum(ys[0], ys[1]), np.minimum(ys[2], ys[3])) <= k[3])
+    )
+    return ok.tolist()
 
 
 def _lot_building(
