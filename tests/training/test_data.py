@@ -83,6 +83,23 @@ def test_split_levels(coco, tmp_path, fractions, expected):
         split_levels(data, (0.5, 0.6))
 
 
+def test_split_keep_levels(coco, tmp_path):
+    path, _ = coco
+    full = split_levels(json.loads(path.read_text()), (0.3, 0.3, 0.4), seed=1)
+    dst = tmp_path / "oh.json"
+    counts = split_file(path, dst, (0.3, 0.3, 0.4), seed=1, keep=["OH"])
+    assert counts == {"OH": 3, "H": 0, "N": 0}
+    data = json.loads(dst.read_text())
+    oh_ids = {r["id"] for r in full["images"] if r["supervision_level"] == "OH"}
+    assert {r["id"] for r in data["images"]} == oh_ids  # the same images as in the full split
+    assert {a["image_id"] for a in data["annotations"]} == oh_ids
+    assert data["annotations"] == [a for a in full["annotations"] if a["image_id"] in oh_ids]
+    two = split_levels(json.loads(path.read_text()), (0.3, 0.3, 0.4), seed=1, keep=("OH", "H"))
+    assert sorted(r["supervision_level"] for r in two["images"]) == ["H"] * 3 + ["OH"] * 3
+    with pytest.raises(InputError, match="keep"):
+        split_levels(full, (0.3, 0.7), keep=["X"])
+
+
 def _check_consistent(s):
     """roof == footprint + offset, and the stated offset angle matches the mean offset direction."""
     for b in s.buildings:

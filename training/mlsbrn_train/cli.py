@@ -79,7 +79,12 @@ def _cmd_split(args) -> int:
     from .data.splits import split_file
 
     counts = split_file(
-        args.annotations, args.output, args.fractions, seed=args.seed, overwrite=args.overwrite
+        args.annotations,
+        args.output,
+        args.fractions,
+        seed=args.seed,
+        overwrite=args.overwrite,
+        keep=args.keep,
     )
     print(json.dumps(counts))
     return 0
@@ -147,6 +152,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("-o", "--output", required=True)
     s.add_argument("--fractions", type=float, nargs="+", default=[0.3, 0.7], help="OH H [N], summing to 1")
     s.add_argument("--seed", type=int, default=0)
+    s.add_argument(
+        "--keep",
+        nargs="+",
+        choices=["OH", "H", "N"],
+        default=None,
+        help="write only the images of these levels (e.g. --keep OH: the X^OH subset LOFT-FOA trains on)",
+    )
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=_cmd_split)
     return p

@@ -2,7 +2,8 @@
 
 A seeded random subset of images keeps its offsets (X^OH); for X^H images ``offset`` and the roof
 fields (``roof_mask``, ``roof_bbox``, ``building_bbox``) are dropped and ``segmentation`` / ``bbox`` become
-the footprint; X^N images also lose ``building_height``.
+the footprint; X^N images also lose ``building_height``. ``keep`` drops the images (and their
+annotations) of the other levels, e.g. ``keep=("OH",)`` gives the X^OH-only subset that LOFT-FOA trains on.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import copy
 import json
 from pathlib import Path
-from typing import Any, Dict, Sequence, Union
+from typing import Any, Dict, Optional, Sequence, Union
 
 import numpy as np
 
@@ -39,17 +40,26 @@ def _to_footprint_only(ann: Dict[str, Any]) -> Dict[str, Any]:
     return a
 
 
-def split_levels(coco: Dict[str, Any], fractions: Sequence[float], seed: int = 0) -> Dict[str, Any]:
+def split_levels(
+    coco: Dict[str, Any],
+    fractions: Sequence[float],
+    seed: int = 0,
+    keep: Optional[Sequence[str]] = None,
+) -> Dict[str, Any]:
     """Return a copy of ``coco`` whose images are X^OH / X^H / X^N in the given fractions.
 
     ``fractions``: ``(oh, h)`` (e.g. 0.3, 0.7) or ``(oh, h, n)`` (e.g. 0.3, 0.3, 0.4); they must sum to 1.
-    The image record gets ``supervision_level``.
+    The image record gets ``supervision_level``. ``keep``: levels to keep (default all); the level of an
+    image does not depend on ``keep``, so the kept images are exactly those of the full split.
     """
     fr = [float(f) for f in fractions]
     if len(fr) == 2:
         fr.append(0.0)
     if len(fr) != 3 or any(f < 0 for f in fr) or abs(sum(fr) - 1.0) > 1e-6:
         raise InputError(f"fractions {list(fractions)} must be 2 or 3 non-negative numbers summing to 1")
+    kept = set(keep) if keep is not None else {"OH", "H", "N"}
+    if not kept or kept - {"OH", "H", "N"}:
+        raise InputError(f"keep {list(keep or [])}: give one or more of OH, H, N")
     images = sorted(coco["images"], key=lambda r: r["id"])
     n = len(images)
     order = np.random.default_rng(seed).permutation(n)
@@ -61,12 +71,16 @@ def split_levels(coco: Dict[str, Any], fractions: Sequence[float], seed: int = 0
     out = {k: copy.deepcopy(v) for k, v in coco.items() if k not in ("images", "annotations")}
     out["images"] = []
     for rec in coco["images"]:
+        if level[rec["id"]] not in kept:
+            continue
         r = dict(rec)
         r["supervision_level"] = level[rec["id"]]
         out["images"].append(r)
     anns = []
     for a in coco["annotations"]:
         lev = level[a["image_id"]]
+        if lev not in kept:
+            continue
         if lev == "OH":
             anns.append(copy.deepcopy(a))
             continue
@@ -84,13 +98,14 @@ def split_file(
     fractions: Sequence[float],
     seed: int = 0,
     overwrite: bool = False,
+    keep: Optional[Sequence[str]] = None,
 ) -> Dict[str, int]:
-    """Read ``src``, write the split to ``dst`` atomically; return the image count per level."""
+    """Read ``src``, write the split to ``dst`` atomically; return the count of written images per level."""
     try:
         coco = json.loads(Path(src).read_text())
     except FileNotFoundError:
         raise InputError(f"annotation file {src} not found") from None
-    out = split_levels(coco, fractions, seed)
+    out = split_levels(coco, fractions, seed, keep)
     with atomic_path(dst, overwrite=overwrite) as tmp:
         tmp.write_text(json.dumps(out))
     counts: Dict[str, int] = {"OH": 0, "H": 0, "N": 0}
