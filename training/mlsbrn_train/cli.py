@@ -48,6 +48,8 @@ def _cmd_evaluate(args) -> int:
         seed=args.seed,
         tile_size=args.tile_size,
         score_threshold=args.score_threshold,
+        styles=_csv(args.styles, str),
+        off_nadir_deg=tuple(_csv(args.off_nadir, float)),
         device=args.device,
         json_out=args.json,
         overwrite=args.overwrite,
@@ -55,6 +57,13 @@ def _cmd_evaluate(args) -> int:
     )
     print(json.dumps(summary, indent=2))
     return 0
+
+
+def _csv(text: str, kind):
+    try:
+        return [kind(v) for v in text.split(",") if v.strip()]
+    except ValueError:
+        raise InputError(f"could not read '{text}' as a comma-separated list") from None
 
 
 def _cmd_export(args) -> int:
@@ -114,7 +123,16 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--images", help="image folder of --data (default: images/ beside it)")
     e.add_argument("--n", type=int, default=20, help="synthetic test images (without --data)")
     e.add_argument("--seed", type=int, default=12345, help="seed of the synthetic test split")
-    e.add_argument("--tile-size", type=int, default=None, help="synthetic tile size (default: the model's)")
+    e.add_argument(
+        "--tile-size",
+        type=int,
+        default=None,
+        help="synthetic tile size; a checkpoint runs at it (default: the model's)",
+    )
+    e.add_argument(
+        "--styles", default="suburb,midrise", help="city styles of the synthetic split, comma-separated"
+    )
+    e.add_argument("--off-nadir", default="10,35", help="off-nadir range LO,HI of the synthetic split, deg")
     e.add_argument("--score-threshold", type=float, default=0.4)
     e.add_argument("--device", default="cpu")
     e.add_argument("--json", help="write the summary JSON here")
