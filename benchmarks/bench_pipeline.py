@@ -21,7 +21,7 @@ Scenes: a 2048^2 block rendered by the project's generator, repeated by windows 
 (deflate, tiled), with the generator's view tags. Expect about 5 us/px of model time for ``tiny`` on
 two CPU cores (16384^2 takes about half an hour there); ``--sizes`` chooses the sizes.
 
-    python benchmarks/bench_pipeline.py [--sizes 4096,16384] [--model tiny|fixture|M.onnx] [--threads N]
+    python benchmarks/bench_pipeline.py [--sizes 4096,16384] [--model tiny|fixture|M.onnx] [--checkpoint M.pt] [--threads N]
 """
 
 from __future__ import annotations
@@ -153,7 +153,30 @@ def child(args: argparse.Namespace) -> None:
     print("RESULT " + json.dumps(rec))
 
 
-def ort_vs_torch(model_path: Path, kind: str, image: Path, n_tiles: int, threads: int | None) -> dict:
+def _torch_model(kind: str, model_path: Path, checkpoint: str | None, tile: int):
+    """The eager torch twin of the benchmarked ONNX model, or None (no torch / no checkpoint)."""
+    if not _have_torch() or (kind != "tiny" and not checkpoint):
+        return None
+    import torch
+
+    if checkpoint:  # a trained checkpoint, with the per-tile limits its export at ``tile`` has
+        from mlsbrn_train.export import scale_limits_to_tile
+        from mlsbrn_train.train import load_model
+
+        model = load_model(checkpoint)
+        scale_limits_to_tile(model, (tile / model.cfg_full.data.tile_size) ** 2)  # type: ignore[attr-defined]
+        return model.eval()
+    from mlsbrn_train.config import ModelConfig
+    from mlsbrn_train.model import build_model
+
+    model = build_model(ModelConfig(backbone="tiny", fpn_channels=32), gsd_m=0.5)
+    model.load_state_dict(torch.load(model_path.with_suffix(".pt")))
+    return model.eval()
+
+
+def ort_vs_torch(
+    model_path: Path, kind: str, image: Path, n_tiles: int, threads: int | None, checkpoint: str | None = None
+) -> dict:
     """Per-tile inference time of onnxruntime and eager torch on the same tiles of ``image``."""
     import rasterio
     from rasterio.windows import Window
@@ -173,19 +196,17 @@ def ort_vs_torch(model_path: Path, kind: str, image: Path, n_tiles: int, threads
     k_ort = [len(om.predict(x)) for x in tiles]
     ort_ms = (time.perf_counter() - t) / n_tiles * 1000
     out = {"onnxruntime_ms_per_tile": ort_ms, "detections_per_tile": float(np.mean(k_ort)), "tile": ts}
-    if kind != "tiny" or not _have_torch():
+    model = _torch_model(kind, model_path, checkpoint, ts)
+    if model is None:
         out["torch_ms_per_tile"] = None
-        out["torch_note"] = "eager torch needs the tiny model built here (and torch installed)"
+        out["torch_note"] = (
+            "eager torch needs torch and the tiny model built here or --checkpoint of the ONNX"
+        )
         return out
     import torch
-    from mlsbrn_train.config import ModelConfig
-    from mlsbrn_train.model import build_model
 
     if threads:
         torch.set_num_threads(threads)
-    model = build_model(ModelConfig(backbone="tiny", fpn_channels=32), gsd_m=0.5)
-    model.load_state_dict(torch.load(model_path.with_suffix(".pt")))
-    model.eval()
     with torch.no_grad():
         model(torch.from_numpy(tiles[0])[None])
         t = time.perf_counter()
@@ -208,6 +229,9 @@ def main(argv=None) -> int:
     )
     ap.add_argument(
         "--compare-tiles", type=int, default=8, help="tiles for the onnxruntime / torch comparison"
+    )
+    ap.add_argument(
+        "--checkpoint", default=None, help="training checkpoint (.pt) of --model PATH.onnx, for eager torch"
     )
     ap.add_argument("--score-threshold", type=float, default=None, help="default: the model's")
     ap.add_argument("--json", default=None, help="also write the results to this JSON file")
@@ -267,7 +291,12 @@ def main(argv=None) -> int:
             f"peak RSS {results[-1]['size']}^2 / {results[0]['size']}^2 = {summary['rss_ratio_largest_vs_smallest']:.2f}"
         )
     cmp_ = ort_vs_torch(
-        model_path, kind, make_scene(int(args.sizes.split(",")[0]), work), args.compare_tiles, args.threads
+        model_path,
+        kind,
+        make_scene(int(args.sizes.split(",")[0]), work),
+        args.compare_tiles,
+        args.threads,
+        args.checkpoint,
     )
     summary["ort_vs_torch"] = cmp_
     tms = cmp_["torch_ms_per_tile"]
