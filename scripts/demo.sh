@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # Set up the core (no torch) in .venv and run the main job on the embedded default (model + sample scene).
-# Until a trained default model is embedded (docs/model-card.md), it generates the sample scene and shows it.
+# Without an embedded default model (a checkout that dropped it) it generates the sample scene and shows it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3}
@@ -11,7 +11,7 @@ out=${1:-out/demo}
 if .venv/bin/python -c "from mlsbrn_geo.api import default_model_path; default_model_path()" 2>/dev/null; then
   .venv/bin/mlsbrn demo -o "$out" --overwrite
 else
-  echo "No trained default model is embedded yet (see docs/model-card.md): generating and showing the sample scene."
+  echo "No default model is embedded in this checkout (see docs/model-card.md): generating and showing the sample scene."
   .venv/bin/mlsbrn synth "$out" --size 768 --seed 7 --style midrise --gsd 0.5 --off-nadir 20 --overwrite
   .venv/bin/mlsbrn info "$out/image.tif"
   echo "Open $out/preview.png (footprints and roofs drawn), $out/image.tif and $out/truth.gpkg in QGIS."

@@ -22,7 +22,10 @@ resume=""
 [ -f runs/default/last.pt ] && resume="--resume"
 # shellcheck disable=SC2086
 $PY/mlsbrn-train train "$CFG" --out runs/default --threads "${THREADS:-2}" $resume $DEVICE
-$PY/mlsbrn-train export runs/default/last.pt -o runs/default/model.onnx --fp16-weights --overwrite --model-version "${VERSION:-0.1.0}"
-$PY/mlsbrn-train evaluate runs/default/model.onnx --json runs/default/eval.json --overwrite
+# trained on 256 px tiles, exported for 512 px inference tiles (fewer overlaps; see docs/model-card.md)
+$PY/mlsbrn-train export runs/default/last.pt -o runs/default/model.onnx --fp16-weights --overwrite \
+  --model-version "${VERSION:-0.1.0}" --tile-size 512 --max-building-px 160
+$PY/mlsbrn-train evaluate runs/default/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
+  --n 16 --json runs/default/eval.json --overwrite
 $PY/python benchmarks/accuracy.py --model runs/default/model.onnx --json runs/default/accuracy.json
 # ship it: cp runs/default/model.onnx mlsbrn_geo/data/models/default.onnx
