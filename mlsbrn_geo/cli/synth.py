@@ -61,7 +61,8 @@ def add_parser(subparsers) -> None:
     p.set_defaults(func=run)
 
 
-def _floats(text: str, name: str):
+def number_or_range(text: str, name: str):
+    """``"V"`` -> V, ``"LO,HI"`` -> (LO, HI) for the option ``name``; anything else is an InputError."""
     from ..errors import InputError
 
     try:
@@ -86,9 +87,9 @@ def run(args: argparse.Namespace) -> int:
             styles = [s.strip() for s in args.style.split(",")]
             ranges["style"] = styles if len(styles) > 1 else styles[0]
         if args.gsd:
-            ranges["gsd_m"] = _floats(args.gsd, "--gsd")
+            ranges["gsd_m"] = number_or_range(args.gsd, "--gsd")
         if args.off_nadir:
-            ranges["off_nadir_deg"] = _floats(args.off_nadir, "--off-nadir")
+            ranges["off_nadir_deg"] = number_or_range(args.off_nadir, "--off-nadir")
         for name, val in (
             ("offset_angle_deg", args.offset_angle),
             ("sun_azimuth_deg", args.sun_azimuth),
@@ -108,8 +109,8 @@ def run(args: argparse.Namespace) -> int:
             )
         print(f"wrote {args.tiles} tiles to {paths['images']} and {paths['annotations']}", file=sys.stderr)
         return 0
-    gsd = _floats(args.gsd, "--gsd") if args.gsd else 0.5
-    off = _floats(args.off_nadir, "--off-nadir") if args.off_nadir else 20.0
+    gsd = number_or_range(args.gsd, "--gsd") if args.gsd else 0.5
+    off = number_or_range(args.off_nadir, "--off-nadir") if args.off_nadir else 20.0
     if isinstance(gsd, tuple) or isinstance(off, tuple):
         raise InputError("--gsd / --off-nadir ranges are for --tiles; give one number for a single scene")
     spec = SceneSpec(

@@ -239,3 +239,8 @@ def test_resumed_log_keeps_earlier_rows_when_columns_change(tmp_path):
     rows = list(csv.DictReader(open(tmp_path / "losses.csv")))
     assert [r["step"] for r in rows] == ["1", "2", "3"]
     assert rows[0]["total"] == "5.0" and rows[0]["rpn_active"] == "" and rows[2]["rpn_active"] == "0.5"
+
+
+def test_evaluate_cli_bad_off_nadir_range_is_explained(capsys):
+    assert main(["evaluate", "missing.pt", "--off-nadir", "5,40,7"]) != 0
+    assert "give one number or LO,HI" in capsys.readouterr().err

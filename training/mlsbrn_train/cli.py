@@ -48,8 +48,8 @@ def _cmd_evaluate(args) -> int:
         seed=args.seed,
         tile_size=args.tile_size,
         score_threshold=args.score_threshold,
-        styles=_csv(args.styles, str),
-        off_nadir_deg=tuple(_csv(args.off_nadir, float)),
+        styles=[v.strip() for v in args.styles.split(",") if v.strip()],
+        off_nadir_deg=_range(args.off_nadir, "--off-nadir"),
         device=args.device,
         json_out=args.json,
         overwrite=args.overwrite,
@@ -59,11 +59,11 @@ def _cmd_evaluate(args) -> int:
     return 0
 
 
-def _csv(text: str, kind):
-    try:
-        return [kind(v) for v in text.split(",") if v.strip()]
-    except ValueError:
-        raise InputError(f"could not read '{text}' as a comma-separated list") from None
+def _range(text: str, name: str):
+    from mlsbrn_geo.cli.synth import number_or_range
+
+    v = number_or_range(text, name)
+    return v if isinstance(v, tuple) else (v, v)
 
 
 def _cmd_export(args) -> int:
