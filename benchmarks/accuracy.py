@@ -23,9 +23,18 @@ from shapely import affinity
 
 from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.evaluate import FootprintEvaluator
+from mlsbrn_geo.geometry import ViewGeometry
 from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
 
 FIRST_SEED = 900_000
+
+
+def _predicted_view(res) -> ViewGeometry:
+    """The model's image angles (what the angle metrics measure), even when metadata angles were used."""
+    d = res.run.get("view_predicted")
+    if not d:
+        return ViewGeometry(float("nan"), float("nan"), res.view.gsd_m)
+    return ViewGeometry(d["off_nadir_deg"], d["offset_angle_deg"], d["gsd_m"])
 
 
 def main(argv=None) -> int:
@@ -37,6 +46,18 @@ def main(argv=None) -> int:
     p.add_argument("--styles", default=",".join(STYLES))
     p.add_argument("--off-nadir", default="5,40", help="range LO,HI, deg")
     p.add_argument("--regularise", default="right_angles")
+    p.add_argument(
+        "--footprint-source",
+        default="rofe",
+        choices=["rofe", "roof_offset", "roof_height"],
+        help="see reconstruct",
+    )
+    p.add_argument(
+        "--angle-mode",
+        default="predicted",
+        choices=["predicted", "metadata", "auto"],
+        help="image angles: the model's (default; what the angle metrics measure) or the scene's metadata",
+    )
     p.add_argument("--json", default=None, help="also write the result here")
     args = p.parse_args(argv)
 
@@ -60,7 +81,11 @@ def main(argv=None) -> int:
             folder = Path(tmp) / f"scene{i}"
             write_scene(scene, folder)
             res = reconstruct(
-                folder / "image.tif", args.model, regularise=args.regularise, angle_mode="predicted"
+                folder / "image.tif",
+                args.model,
+                regularise=args.regularise,
+                angle_mode=args.angle_mode,
+                footprint_source=args.footprint_source,
             )
             truth = scene.buildings
             b = res.buildings.to_crs(scene.crs) if res.buildings.crs != scene.crs else res.buildings
@@ -75,7 +100,7 @@ def main(argv=None) -> int:
                 gt_offsets=[t.offset_px for t in truth],
                 pred_heights=b["height_m"].to_numpy(float),
                 gt_heights=[t.height_m for t in truth],
-                pred_view=res.view,
+                pred_view=_predicted_view(res),
                 gt_view=scene.view,
             )
             overall.add_image(**kw)
@@ -94,6 +119,8 @@ def main(argv=None) -> int:
         "off_nadir_deg": [lo, hi],
         "first_seed": FIRST_SEED,
         "regularise": args.regularise,
+        "footprint_source": args.footprint_source,
+        "angle_mode": args.angle_mode,
         "seconds": round(time.perf_counter() - t0, 1),
         "overall": overall.summary(),
         "per_style": {k: v.summary() for k, v in per_style.items()},

@@ -24,7 +24,7 @@ import numpy as np
 import rasterio
 
 from . import __version__, geometry
-from .buildings import BuildingOptions, assemble
+from .buildings import BuildingOptions, assemble, finalise_tile, shift_roofs_by_height
 from .errors import InputError
 from .geometry import ViewGeometry
 from .model import OnnxModel, Predictor
@@ -47,7 +47,7 @@ DATA_DIR = Path(__file__).resolve().parent / "data"
 DEFAULT_MODEL = DATA_DIR / "models" / "default.onnx"
 SAMPLE_DIR = DATA_DIR / "sample"
 ANGLE_MODES = ("predicted", "metadata", "auto")
-FOOTPRINT_SOURCES = ("rofe", "roof_offset")
+FOOTPRINT_SOURCES = ("rofe", "roof_offset", "roof_height")
 
 
 def default_model_path() -> Path:
@@ -190,7 +190,9 @@ def reconstruct(
         score_threshold: detection threshold (default: the model's).
         regularise: one of ``right_angles``, ``right_angles_diagonals``, ``any_angle``, ``none``.
         tolerance_m: simplification tolerance, metres. min_area_m2: smallest footprint kept, m2.
-        footprint_source: ``rofe`` (footprint mask) or ``roof_offset`` (roof shifted by -offset).
+        footprint_source: ``rofe`` (footprint mask), ``roof_offset`` (roof shifted back by the predicted
+            offset) or ``roof_height`` (roof shifted back by the offset that the predicted height and the
+            image's view imply, eq. 1: uses the view of ``angle_mode``, best with metadata angles).
         angle_mode: ``predicted`` (PBC), ``metadata`` (image metadata / overrides) or ``auto``
             (metadata when complete, else predicted).
         off_nadir_deg, sensor_azimuth_deg: view overrides (ground incidence; bearing ground->sensor).
@@ -280,14 +282,34 @@ def _run(
             params["score_threshold"] if params["score_threshold"] is not None else meta.score_threshold
         ),
         mask_threshold=float(meta.mask_threshold),
-        footprint_source=params["footprint_source"] if meta.module_on("rofe") else "roof_offset",
+        footprint_source=(
+            params["footprint_source"]
+            if meta.module_on("rofe") or params["footprint_source"] == "roof_height"
+            else "roof_offset"
+        ),
+    )
+    if post.footprint_source == "roof_height" and not meta.module_on("height"):
+        raise InputError(
+            f"footprint_source='roof_height' needs a model with a height head ({meta.model_name} has none); "
+            "use footprint_source='rofe' or 'roof_offset'"
+        )
+    opts = BuildingOptions(
+        params["regularise"],
+        params["tolerance_m"],
+        params["min_area_m2"],
+        use_predicted_height=meta.module_on("height"),
     )
     results: list[TileBuildings] = []
     total = len(plan)
     report(progress, 0, total, "tiles")
     for job in plan:
         check(cancel)
-        results.append(run_tile(source, predictor, job, post))
+        res = run_tile(source, predictor, job, post)
+        t0 = time.perf_counter()
+        # to the work CRS and regularised now: only final polygons are held for the whole image
+        finalise_tile(res, source, float(meta.gsd_m), opts)
+        res.timings["post"] = res.timings.get("post", 0.0) + time.perf_counter() - t0
+        results.append(res)
         report(progress, job.index + 1, total, f"{sum(len(r) for r in results)} buildings")
     check(cancel)
     t_post = time.perf_counter()
@@ -343,13 +365,17 @@ def _run(
     else:
         view, angle_source = ViewGeometry(float("nan"), float("nan"), src_gsd), "none"
 
-    opts = BuildingOptions(
-        params["regularise"],
-        params["tolerance_m"],
-        params["min_area_m2"],
-        use_predicted_height=meta.module_on("height"),
+    if post.footprint_source == "roof_height":
+        if not (np.isfinite(view.off_nadir_deg) and np.isfinite(view.offset_angle_deg)):
+            raise InputError(
+                "footprint_source='roof_height' needs the image's view angles, but neither the metadata "
+                "nor the model gave them; pass off_nadir_deg and sensor_azimuth_deg (CLI: --off-nadir, "
+                "--azimuth) or use footprint_source='rofe'"
+            )
+        shift_roofs_by_height(merged, source, view, plan.scale)
+    buildings, roofs = assemble(
+        merged, source, view, float(meta.gsd_m), out_crs, use_predicted_height=opts.use_predicted_height
     )
-    buildings, roofs = assemble(merged, source, view, float(meta.gsd_m), opts, out_crs)
     t_end = time.perf_counter()
 
     def view_dict(v: Optional[ViewGeometry]) -> Optional[Dict[str, float]]:

@@ -23,7 +23,8 @@ import shapely
 from . import geometry
 from .geometry import ViewGeometry
 from .regularise import regularise
-from .vectorize import pixel_to_map, reproject
+from .tiling import TileBuildings
+from .vectorize import pixel_to_map, reproject, translate
 
 
 @dataclass
@@ -34,47 +35,104 @@ class BuildingOptions:
     use_predicted_height: bool = True
 
 
-def assemble(
-    merged: Dict[str, Any],
-    source: Any,
-    view: ViewGeometry,
-    model_gsd_m: float,
-    options: BuildingOptions,
-    out_crs: Any = None,
-) -> tuple[gpd.GeoDataFrame, gpd.GeoDataFrame]:
-    """Footprints / roofs from source pixels to the output CRS with attributes; returns (buildings, roofs)."""
-    feet = np.asarray(merged["footprints"], dtype=object)
-    roofs = np.asarray(merged["roofs"], dtype=object)
-    n = len(feet)
-    pixel_mode = source.crs is None
-    if pixel_mode:
+def finalise_tile(
+    res: TileBuildings, source: Any, model_gsd_m: float, options: BuildingOptions
+) -> TileBuildings:
+    """One tile's buildings from source pixels to the work CRS, footprints regularised (in place).
+
+    Done per tile, as soon as the tile is vectorised, so that only the final polygons are held for the
+    whole image (memory grows with the buildings' final size, not with their traced outlines and the
+    regularisation's intermediates). Footprints below ``min_area_m2`` are dropped here. The work CRS is
+    the image's projected CRS (or its local metric CRS); without georeference it is source pixels.
+    Sets ``res.space = "work"``, ``res.reg_status`` and ``res.anchors_px`` (footprint centroids, source
+    pixels, for the stable ids).
+    """
+    if res.space == "work":
+        return res
+    n = len(res)
+    res.space = "work"
+    if n == 0:
+        return res
+    feet = np.asarray(res.footprints, dtype=object)
+    roofs = np.asarray(res.roofs, dtype=object)
+    anchors = shapely.get_coordinates(shapely.centroid(feet)).reshape(-1, 2)
+    if source.crs is None:
         # No georeference: work in source pixels, metres assumed = model GSD per pixel.
         unit = float(model_gsd_m)
         work_f, work_r = feet, roofs
         tol, min_area = options.tolerance_m / unit, options.min_area_m2 / unit**2
     else:
-        unit = 1.0
-        work_f = pixel_to_map(feet, source.transform) if n else feet
-        work_r = pixel_to_map(roofs, source.transform) if n else roofs
-        if n and source.work_crs != source.crs:
+        work_f = pixel_to_map(feet, source.transform)
+        work_r = pixel_to_map(roofs, source.transform)
+        if source.work_crs != source.crs:
             work_f = reproject(work_f, source.crs, source.work_crs)
             work_r = reproject(work_r, source.crs, source.work_crs)
         tol, min_area = options.tolerance_m, options.min_area_m2
     reg = regularise(work_f, options.regularise, tol, min_area)
-    keep = reg.keep
-    work_f = reg.geometries
+    k = np.flatnonzero(reg.keep)
+    res.footprints = list(reg.geometries[k])
+    res.roofs = list(work_r[k])
+    res.reg_status = [reg.status[i] for i in k]
+    res.anchors_px = anchors[k]
+    res.scores = res.scores[k]
+    res.heights = res.heights[k]
+    res.offsets_model = res.offsets_model[k]
+    res.offsets_src = res.offsets_src[k]
+    return res
+
+
+def shift_roofs_by_height(
+    merged: Dict[str, Any], source: Any, view: ViewGeometry, scale: Any
+) -> Dict[str, Any]:
+    """``roof_height`` footprints: each roof outline (work CRS) moved back by ``view.offset_px(height)``.
+
+    The offset of a building of height ``h`` is ``h * tan(off_nadir) / gsd`` pixels along the image's
+    offset direction (eq. 1); ``view`` is in source image axes and ``scale`` is source pixels per model
+    pixel. The merged record's offsets become these geometric offsets (the roof-to-footprint vector
+    actually used). Returns ``merged`` (modified).
+    """
+    n = len(merged["footprints"])
+    if n == 0:
+        return merged
+    off_src = np.asarray(view.offset_px(np.asarray(merged["heights"], dtype=np.float64)), dtype=np.float64)
+    off_src = off_src.reshape(-1, 2)
+    if source.crs is None:
+        shift = off_src  # work space = source pixels
+    else:
+        shift = geometry.pixel_vector_to_map(off_src, source.metric_transform)
+    feet = translate(merged["footprints"], -shift)
+    merged["footprints"] = list(feet)
+    merged["offsets_src"] = off_src
+    merged["offsets_model"] = off_src / np.asarray(scale, dtype=np.float64).reshape(1, 2)
+    return merged
+
+
+def assemble(
+    merged: Dict[str, Any],
+    source: Any,
+    view: ViewGeometry,
+    model_gsd_m: float,
+    out_crs: Any = None,
+    use_predicted_height: bool = True,
+) -> tuple[gpd.GeoDataFrame, gpd.GeoDataFrame]:
+    """Merged buildings (work CRS, from :func:`finalise_tile`) -> (buildings, roofs) with attributes."""
+    work_f = np.asarray(merged["footprints"], dtype=object)
+    work_r = np.asarray(merged["roofs"], dtype=object)
+    n = len(work_f)
+    pixel_mode = source.crs is None
+    unit = float(model_gsd_m) if pixel_mode else 1.0
     offsets_src = np.asarray(merged["offsets_src"], dtype=np.float64).reshape(-1, 2)
     offsets_m = geometry.pixel_vector_to_map(offsets_src, source.metric_transform) if n else np.zeros((0, 2))
     if pixel_mode:
         offsets_m = offsets_src * unit * np.array([1.0, -1.0])
     h_pred = np.asarray(merged["heights"], dtype=np.float64)
     h_geom = geometry.height_from_offset(offsets_m, 1.0, view.off_nadir_deg) if n else np.zeros(0)
-    height = h_pred if options.use_predicted_height else h_geom
+    height = h_pred if use_predicted_height else h_geom
     area = shapely.area(work_f) * unit**2 if n else np.zeros(0)
     roof_area = shapely.area(work_r) * unit**2 if n else np.zeros(0)
     attrs = {
         "height_m": height,
-        "height_pred_m": h_pred if options.use_predicted_height else np.full(n, np.nan),
+        "height_pred_m": h_pred if use_predicted_height else np.full(n, np.nan),
         "height_geom_m": h_geom,
         "score": np.asarray(merged["scores"], dtype=np.float64),
         "offset_dx_px": offsets_src[:, 0],
@@ -83,15 +141,12 @@ def assemble(
         "offset_dy_m": offsets_m[:, 1],
         "area_m2": area,
         "roof_area_m2": roof_area,
-        "reg_status": np.asarray(reg.status, dtype=object),
+        "reg_status": np.asarray(merged["reg_status"], dtype=object),
         "tile": np.asarray(merged["tile"], dtype=np.int64),
     }
-    idx = np.flatnonzero(keep)
     # Stable ids: sort by footprint centroid, top-left first (row then column in source pixels).
-    if idx.size:
-        c = shapely.centroid(feet[idx])
-        order = np.lexsort((shapely.get_x(c), shapely.get_y(c)))
-        idx = idx[order]
+    anchors = np.asarray(merged["anchors_px"], dtype=np.float64).reshape(-1, 2)
+    idx = np.lexsort((anchors[:, 0], anchors[:, 1])) if n else np.zeros(0, dtype=int)
     crs = None if pixel_mode else source.work_crs
     cols = {k: v[idx] for k, v in attrs.items()}
     ids = np.arange(1, idx.size + 1, dtype=np.int64)

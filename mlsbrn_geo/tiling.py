@@ -153,15 +153,19 @@ def plan_tiles(
 
 @dataclass
 class TileBuildings:
-    """Buildings found by one tile job, in **source pixels** (serialisable with :meth:`to_dict`).
+    """Buildings found by one tile job (serialisable with :meth:`to_dict`).
 
     Attributes:
-        footprints, roofs: shapely Polygons (source pixels).
+        footprints, roofs: shapely Polygons, in source pixels as a tile job returns them
+            (``space == "source"``), or in the work CRS with regularised footprints once
+            :func:`mlsbrn_geo.buildings.finalise_tile` has run (``space == "work"``).
         scores: ``[N]``; heights: ``[N]`` predicted metres.
         offsets_model: ``[N, 2]`` roof - footprint in model pixels (model GSD, used for heights).
         offsets_src: ``[N, 2]`` the same in source pixels.
         off_nadir_tan, offset_angle_sincos: the tile's PBC prediction (tile axes); ``n_detections``
             is the tile's detection count (its weight for the image-level angles).
+        reg_status, anchors_px: (work space) regularisation status and ``[N, 2]`` footprint centroids
+            in source pixels (the traced outline's, for stable ids).
     """
 
     index: int
@@ -176,6 +180,9 @@ class TileBuildings:
     n_detections: int = 0
     skipped: bool = False
     timings: Dict[str, float] = field(default_factory=dict)
+    space: str = "source"
+    reg_status: List[str] = field(default_factory=list)
+    anchors_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
     def __len__(self) -> int:
         return len(self.footprints)
@@ -194,6 +201,9 @@ class TileBuildings:
             "n_detections": self.n_detections,
             "skipped": self.skipped,
             "timings": dict(self.timings),
+            "space": self.space,
+            "reg_status": list(self.reg_status),
+            "anchors_px": self.anchors_px.tolist(),
         }
 
     @classmethod
@@ -211,6 +221,9 @@ class TileBuildings:
             n_detections=int(d["n_detections"]),
             skipped=bool(d["skipped"]),
             timings=dict(d.get("timings", {})),
+            space=str(d.get("space", "source")),
+            reg_status=[str(v) for v in d.get("reg_status", [])],
+            anchors_px=np.asarray(d.get("anchors_px", []), dtype=np.float64).reshape(-1, 2),
         )
 
 
@@ -220,7 +233,7 @@ class PostParams:
 
     score_threshold: float = 0.5
     mask_threshold: float = 0.5
-    footprint_source: str = "rofe"  # "rofe" | "roof_offset"
+    footprint_source: str = "rofe"  # "rofe" | "roof_offset" | "roof_height"
     max_nodata_fraction: float = 0.5
 
 
@@ -299,8 +312,12 @@ def _vectorise(det: TileDetections, job: TileJob, params: PostParams, res: TileB
         feet = masks_to_polygons(det.footprint_masks, det.boxes, params.mask_threshold)
     elif params.footprint_source == "roof_offset":
         feet = list(translate(roofs, -det.offsets.astype(np.float64)))
+    elif params.footprint_source == "roof_height":
+        feet = list(roofs)  # the roof outline; shifted once the image's view is known (api)
     else:
-        raise ValueError(f"footprint_source {params.footprint_source!r}: use 'rofe' or 'roof_offset'")
+        raise ValueError(
+            f"footprint_source {params.footprint_source!r}: use 'rofe', 'roof_offset' or 'roof_height'"
+        )
     ok = [k for k in range(len(det)) if feet[k] is not None and roofs[k] is not None]
     if not ok:
         return
@@ -325,21 +342,16 @@ def merge_tiles(
     """Concatenate tile results and suppress cross-tile duplicates (greedy by score).
 
     A building is a duplicate of a higher-scored kept one when their footprints overlap with IoU above
-    ``iou_threshold`` or when the intersection covers ``ios_threshold`` of the smaller one. Returns a
-    dict of arrays/lists (footprints, roofs, scores, heights, offsets_model, offsets_src, tile).
+    ``iou_threshold`` or when the intersection covers ``ios_threshold`` of the smaller one (ratios: the
+    same in source pixels and in the work CRS). Returns a dict of arrays/lists (footprints, roofs,
+    scores, heights, offsets_model, offsets_src, tile, and reg_status / anchors_px of work-space results).
     """
-    feet, roofs, scores, heights, om, osrc, tile = [], [], [], [], [], [], []
-    for r in results:
-        if not len(r):
-            continue
-        feet.extend(r.footprints)
-        roofs.extend(r.roofs)
-        scores.append(r.scores)
-        heights.append(r.heights)
-        om.append(r.offsets_model)
-        osrc.append(r.offsets_src)
-        tile.append(np.full(len(r), r.index))
-    if not feet:
+    parts = [r for r in results if len(r)]
+    spaces = {r.space for r in parts}
+    if len(spaces) > 1:
+        raise ValueError("merge_tiles: tile results in different spaces (source pixels and work CRS)")
+    work = spaces == {"work"}
+    if not parts:
         z = np.zeros(0)
         return {
             "footprints": [],
@@ -349,14 +361,17 @@ def merge_tiles(
             "offsets_model": np.zeros((0, 2)),
             "offsets_src": np.zeros((0, 2)),
             "tile": np.zeros(0, dtype=int),
+            "reg_status": [],
+            "anchors_px": np.zeros((0, 2)),
         }
-    scores_a = np.concatenate(scores)
+    feet = [g for r in parts for g in r.footprints]
+    scores_a = np.concatenate([r.scores for r in parts])
+    tiles_a = np.concatenate([np.full(len(r), r.index) for r in parts])
     fa = np.asarray(feet, dtype=object)
     order = np.argsort(-scores_a, kind="stable")
     tree = shapely.STRtree(fa)
     areas = shapely.area(fa)
     suppressed = np.zeros(len(fa), dtype=bool)
-    tiles_a = np.concatenate(tile)
     keep = []
     for i in order:
         if suppressed[i]:
@@ -372,14 +387,18 @@ def merge_tiles(
         ios = inter / np.maximum(np.minimum(areas[i], areas[cand]), 1e-12)
         suppressed[cand[(iou > iou_threshold) | (ios > ios_threshold)]] = True
     keep_a = np.asarray(sorted(keep), dtype=int)
+    roofs = [g for r in parts for g in r.roofs]
+    status = [s for r in parts for s in r.reg_status] if work else []
     return {
         "footprints": [feet[k] for k in keep_a],
         "roofs": [roofs[k] for k in keep_a],
         "scores": scores_a[keep_a],
-        "heights": np.concatenate(heights)[keep_a],
-        "offsets_model": np.concatenate(om)[keep_a],
-        "offsets_src": np.concatenate(osrc)[keep_a],
+        "heights": np.concatenate([r.heights for r in parts])[keep_a],
+        "offsets_model": np.concatenate([r.offsets_model for r in parts])[keep_a],
+        "offsets_src": np.concatenate([r.offsets_src for r in parts])[keep_a],
         "tile": tiles_a[keep_a],
+        "reg_status": [status[k] for k in keep_a] if work else [],
+        "anchors_px": (np.concatenate([r.anchors_px for r in parts])[keep_a] if work else np.zeros((0, 2))),
     }
 
 

@@ -45,9 +45,10 @@ def add_parser(subparsers) -> None:
     p.add_argument("--min-area", type=float, default=10.0, metavar="M2", help="smallest footprint kept, m2")
     p.add_argument(
         "--footprint-source",
-        choices=["rofe", "roof_offset"],
+        choices=["rofe", "roof_offset", "roof_height"],
         default="rofe",
-        help="footprint from the ROFE mask or from the roof shifted by the offset",
+        help="footprint from the ROFE mask, the roof shifted back by the predicted offset (roof_offset), or "
+        "by the offset implied by the predicted height and the image's view angles (roof_height)",
     )
     p.add_argument(
         "--angle-mode",

@@ -44,6 +44,7 @@ REGULARISE_OPTIONS: List[Tuple[str, str]] = [
 FOOTPRINT_SOURCE_OPTIONS: List[Tuple[str, str]] = [
     ("Footprint head (ROFE)", "rofe"),
     ("Roof shifted back by its offset", "roof_offset"),
+    ("Roof shifted back by the offset its height implies (needs view angles)", "roof_height"),
 ]
 ANGLE_MODE_OPTIONS: List[Tuple[str, str]] = [
     ("Auto (image metadata if present, else predicted)", "auto"),

@@ -62,6 +62,39 @@ def test_out_crs_and_roof_offset_footprints(tmp_path):
     _check(res, truth)
 
 
+@pytest.mark.parametrize("crs,gsd", [("EPSG:32650", 0.4), ("EPSG:4326", 0.6), (None, 0.5)])
+def test_roof_height_footprints(tmp_path, crs, gsd):
+    # roofs moved back by h * tan(off_nadir) / gsd along the view: exact heights -> exact footprints
+    truth = write_scene(tmp_path / "a.tif", crs=crs, gsd_m=gsd, seed=4, off_nadir_deg=30.0)
+    kw = dict(footprint_source="roof_height", tolerance_m=0.5, min_area_m2=1.0, pixel_coords=crs is None)
+    if crs is None:  # no georeference: the view comes from arguments (north assumed up)
+        kw.update(angle_mode="metadata", off_nadir_deg=30.0, sensor_azimuth_deg=210.0)
+    res = reconstruct(truth.path, Oracle(truth), **kw)
+    assert res.run["parameters"]["footprint_source"] == "roof_height"
+    _check(res, truth)
+    # the offsets written are the geometric ones used for the shift
+    assert np.allclose(res.buildings["height_geom_m"], res.buildings["height_m"], rtol=1e-3)
+
+
+def test_roof_height_needs_view_angles(tmp_path):
+    truth = write_scene(tmp_path / "a.tif", tags=False, seed=5)
+    oracle = Oracle(truth, modules={"pbc": False, "rofe": True, "height": True})
+    with pytest.raises(InputError, match="view angles"):
+        reconstruct(truth.path, _NoAngles(oracle), footprint_source="roof_height")
+
+
+class _NoAngles:
+    """An oracle whose image angles and offsets are unknown (a model without PBC and no offsets)."""
+
+    def __init__(self, oracle):
+        self.metadata, self._o = oracle.metadata, oracle
+
+    def predict(self, image, job):
+        d = self._o.predict(image, job)
+        d.offsets[:] = 0.0
+        return d
+
+
 def test_predicted_angles_without_metadata(tmp_path):
     truth = write_scene(tmp_path / "a.tif", tags=False, off_nadir_deg=28.0, sensor_azimuth_deg=120.0, seed=5)
     res = reconstruct(truth.path, Oracle(truth))

@@ -141,3 +141,46 @@ def test_run_job_from_plain_data_matches_in_process(tmp_path):
         local = run_tile(src, OnnxModel(model), job, PostParams())
     assert len(remote) == len(local) == 1
     assert remote.footprints[0].equals(local.footprints[0])
+
+
+def test_finalise_tile_maps_regularises_and_filters(tmp_path):
+    from mlsbrn_geo.buildings import BuildingOptions, finalise_tile
+    from mlsbrn_geo.vectorize import pixel_to_map
+
+    truth = write_scene(tmp_path / "a.tif", size=256, n=2)
+    ragged = shapely.Polygon([(10, 10), (40, 10.3), (40.2, 30), (25, 29.7), (10, 30)])
+    speck = box(100, 100, 102, 102)  # 4 px at 0.5 m: 1 m2, below min_area_m2
+    r = TileBuildings(
+        index=3,
+        footprints=[ragged, speck],
+        roofs=[ragged, speck],
+        scores=np.array([0.9, 0.8]),
+        heights=np.array([5.0, 6.0]),
+        offsets_model=np.ones((2, 2)),
+        offsets_src=np.ones((2, 2)),
+    )
+    with RasterSource(truth.path) as src:
+        finalise_tile(r, src, 0.5, BuildingOptions("right_angles", 1.0, 10.0))
+        assert r.space == "work" and len(r) == 1 and r.heights.tolist() == [5.0]
+        assert r.reg_status == ["regularised"]
+        expected = pixel_to_map([ragged], src.transform)[0]
+        assert r.roofs[0].equals(expected)  # roofs mapped, not regularised
+        assert shapely.get_num_coordinates(r.footprints[0]) == 5  # a rectangle
+        assert r.footprints[0].intersection(expected).area / expected.area > 0.95
+        assert np.allclose(r.anchors_px, [[ragged.centroid.x, ragged.centroid.y]])
+        again = finalise_tile(r, src, 0.5, BuildingOptions("right_angles", 1.0, 10.0))
+        assert again is r and len(r) == 1  # idempotent
+    back = TileBuildings.from_dict(json.loads(json.dumps(r.to_dict())))
+    assert back.space == "work" and back.reg_status == r.reg_status
+    assert np.allclose(back.anchors_px, r.anchors_px)
+    src_space = TileBuildings(
+        index=4,
+        footprints=[box(0, 0, 10, 10)],
+        roofs=[box(0, 0, 10, 10)],
+        scores=np.array([0.9]),
+        heights=np.array([5.0]),
+        offsets_model=np.zeros((1, 2)),
+        offsets_src=np.zeros((1, 2)),
+    )
+    with pytest.raises(ValueError, match="different spaces"):
+        merge_tiles([r, src_space])

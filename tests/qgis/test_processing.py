@@ -133,9 +133,11 @@ def test_parameters_reach_the_core(plugin, scene, tmp_path):
         {
             "INPUT": str(scene.image), "MODEL": str(scene.model), "OUTPUT": str(out2),
             "ANGLE_MODE": 2, "OFF_NADIR": 25.0, "SENSOR_AZIMUTH": 135.0, "TOLERANCE": 2.5, "MIN_AREA": 4.0,
+            "FOOTPRINT_SOURCE": 2,
         },
     )  # fmt: skip
     record = read_run_record(out2)
+    assert record["parameters"]["footprint_source"] == "roof_height"
     assert record["angle_source"] == "metadata"
     assert record["view_used"]["off_nadir_deg"] == pytest.approx(25.0)
     assert record["view_used"]["sensor_azimuth_deg"] == pytest.approx(135.0, abs=1e-6)
