@@ -491,12 +491,24 @@ def render(
     return "\n".join(lines) + "\n"
 
 
+#: Text below this line of an existing doc is written by people (the discussion) and kept on rewrite.
+DISCUSSION_MARKER = (
+    "<!-- discussion: written by hand below this line, kept when the script rewrites the doc -->"
+)
+
+
 def write_doc(path: Path, text: str) -> None:
+    """Write the generated doc atomically, keeping an existing hand-written discussion below the marker."""
     from mlsbrn_geo.io_atomic import atomic_path
 
+    tail = ""
+    if path.is_file():
+        old = path.read_text()
+        if DISCUSSION_MARKER in old:
+            tail = old[old.index(DISCUSSION_MARKER) :]
     path.parent.mkdir(parents=True, exist_ok=True)
     with atomic_path(path, overwrite=True) as tmp:
-        tmp.write_text(text)
+        tmp.write_text(text + ("\n" + tail if tail else ""))
 
 
 # ------------------------------------------------------------------------------------------------ main

@@ -94,3 +94,14 @@ def test_end_to_end_micro_and_resume(ml, tmp_path):
     # other settings in the same work folder are refused
     with pytest.raises(SystemExit, match="other settings"):
         ml.main(argv[:7] + ["3"] + argv[8:])
+
+
+def test_doc_rewrite_keeps_the_discussion(ml, tmp_path):
+    doc = tmp_path / "m.md"
+    ml.write_doc(doc, "# table v1\n")
+    assert doc.read_text() == "# table v1\n"
+    doc.write_text(doc.read_text() + "\n" + ml.DISCUSSION_MARKER + "\n\nWhy claim 1 fails.\n")
+    ml.write_doc(doc, "# table v2\n")
+    text = doc.read_text()
+    assert text.startswith("# table v2\n") and "table v1" not in text
+    assert text.endswith(ml.DISCUSSION_MARKER + "\n\nWhy claim 1 fails.\n")
