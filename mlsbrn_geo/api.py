@@ -299,40 +299,8 @@ def _run(
         params["min_area_m2"],
         use_predicted_height=meta.module_on("height"),
     )
-    results: list[TileBuildings] = []
-    total = len(plan)
-    report(progress, 0, total, "tiles")
-    for job in plan:
-        check(cancel)
-        res = run_tile(source, predictor, job, post)
-        t0 = time.perf_counter()
-        # to the work CRS and regularised now: only final polygons are held for the whole image
-        finalise_tile(res, source, float(meta.gsd_m), opts)
-        res.timings["post"] = res.timings.get("post", 0.0) + time.perf_counter() - t0
-        results.append(res)
-        report(progress, job.index + 1, total, f"{sum(len(r) for r in results)} buildings")
-    check(cancel)
-    t_post = time.perf_counter()
-    merged = merge_tiles(results)
-
-    # ---- image angles: predicted (PBC, or from offsets + heights) and from metadata ----
+    # the metadata view first: a run that cannot use it fails before any tile is computed
     src_gsd = source.gsd_m if source.gsd_m is not None else float(meta.gsd_m)
-    pred_view: Optional[ViewGeometry] = None
-    if meta.module_on("pbc"):
-        tan_t, sincos = image_angles(results)
-        if np.isfinite(tan_t) and np.all(np.isfinite(sincos)):
-            pred_view = ViewGeometry(
-                math.degrees(math.atan(max(tan_t, 0.0))), _angle_to_source_axes(sincos, plan.scale), src_gsd
-            )
-    if pred_view is None and len(merged["scores"]) and meta.module_on("height"):
-        on, ang = geometry.image_angles_from_offsets(
-            merged["offsets_model"], merged["heights"], float(meta.gsd_m)
-        )
-        if np.isfinite(on):
-            rad = math.radians(ang)
-            pred_view = ViewGeometry(
-                on, _angle_to_source_axes((math.sin(rad), math.cos(rad)), plan.scale), src_gsd
-            )
     vm = source.view_metadata()
     md_off = params["off_nadir_deg"] if params["off_nadir_deg"] is not None else vm.off_nadir_deg
     md_az = (
@@ -354,6 +322,39 @@ def _run(
             "angle_mode='metadata' but the image has no usable view metadata (IMD, DIMAP, tags or "
             "IMAGE.view.json sidecar); pass off_nadir_deg and sensor_azimuth_deg (CLI: --off-nadir, --azimuth)"
         )
+    results: list[TileBuildings] = []
+    total = len(plan)
+    report(progress, 0, total, "tiles")
+    for job in plan:
+        check(cancel)
+        res = run_tile(source, predictor, job, post)
+        t0 = time.perf_counter()
+        # to the work CRS and regularised now: only final polygons are held for the whole image
+        finalise_tile(res, source, float(meta.gsd_m), opts)
+        res.timings["post"] = res.timings.get("post", 0.0) + time.perf_counter() - t0
+        results.append(res)
+        report(progress, job.index + 1, total, f"{sum(len(r) for r in results)} buildings")
+    check(cancel)
+    t_post = time.perf_counter()
+    merged = merge_tiles(results)
+
+    # ---- image angles: predicted (PBC, or from offsets + heights) and from metadata ----
+    pred_view: Optional[ViewGeometry] = None
+    if meta.module_on("pbc"):
+        tan_t, sincos = image_angles(results)
+        if np.isfinite(tan_t) and np.all(np.isfinite(sincos)):
+            pred_view = ViewGeometry(
+                math.degrees(math.atan(max(tan_t, 0.0))), _angle_to_source_axes(sincos, plan.scale), src_gsd
+            )
+    if pred_view is None and len(merged["scores"]) and meta.module_on("height"):
+        on, ang = geometry.image_angles_from_offsets(
+            merged["offsets_model"], merged["heights"], float(meta.gsd_m)
+        )
+        if np.isfinite(on):
+            rad = math.radians(ang)
+            pred_view = ViewGeometry(
+                on, _angle_to_source_axes((math.sin(rad), math.cos(rad)), plan.scale), src_gsd
+            )
     if mode == "predicted" and pred_view is None:
         raise InputError(
             "angle_mode='predicted' but the model predicted no image angles (no buildings found?)"

@@ -103,8 +103,10 @@ def test_predicted_angles_without_metadata(tmp_path):
     expect = float(geometry.offset_angle_from_sensor_azimuth(120.0, tuple(truth.transform)[:6]))
     assert geometry.angle_diff_deg(res.view.offset_angle_deg, expect) < 1.0
     _check(res, truth)
+    oracle = Oracle(truth)
     with pytest.raises(InputError, match="view metadata"):
-        reconstruct(truth.path, Oracle(truth), angle_mode="metadata")
+        reconstruct(truth.path, oracle, angle_mode="metadata")
+    assert oracle.calls == 0  # refused before any tile was computed
     # overrides replace metadata
     res2 = reconstruct(
         truth.path, Oracle(truth), angle_mode="metadata", off_nadir_deg=28.0, sensor_azimuth_deg=120.0
