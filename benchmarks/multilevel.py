@@ -43,6 +43,7 @@ side took 2.7-2.9 s/step each while the 2-thread default training held both core
 priority; that machine state would double the estimate.
 
     python benchmarks/multilevel.py                      # the full experiment -> docs/multilevel.md
+    python benchmarks/multilevel.py --budget epochs --doc docs/multilevel-epochs.md  # equal epochs per arm
     python benchmarks/multilevel.py --arms loft_oh30 mlsbrn_30_70 --seeds 0 --steps 100 --doc /tmp/x.md
 """
 
@@ -224,8 +225,35 @@ def paired_diffs(results: Dict[str, Dict[int, Dict]], a: str, b: str, path=("str
 # ------------------------------------------------------------------------------------------------ setup
 
 
-def arm_config(arm: Arm, args: argparse.Namespace, seed: int, data: Dict[str, Path]) -> Dict:
+def split_images(data: Dict[str, Path]) -> Dict[str, int]:
+    """Training images in each split file (the X^OH-only and 30/30 splits hold fewer)."""
+    return {
+        k: len(json.loads(data[k].read_text())["images"])
+        for k in ("oh30", "oh100", "30_70", "30_30", "30_30_40")
+    }
+
+
+def arm_steps(arm: Arm, args: argparse.Namespace, n_images: Dict[str, int]) -> int:
+    """Training steps of an arm: ``--steps`` for every arm (``--budget steps``), or the same number of
+    epochs for every arm (``--budget epochs``, the paper's protocol: ``--steps`` is the budget of an arm
+    that trains on all the images, an arm on fewer images trains proportionally fewer steps)."""
+    if args.budget == "steps":
+        return args.steps
+    return max(1, int(round(args.steps * n_images[arm.split] / n_images["oh100"])))
+
+
+def run_dir_of(out: Path, name: str, seed: int, steps: int, args: argparse.Namespace) -> Path:
+    """``OUT/arms/ARM/sSEED`` for ``--steps`` steps; ``OUT/arms/ARM-NNNsteps/sSEED`` for other counts
+    (an epoch-budget arm with all the images is the same run as its step-budget twin, and is reused)."""
+    folder = name if steps == args.steps else f"{name}-{steps}steps"
+    return out / "arms" / folder / f"s{seed}"
+
+
+def arm_config(
+    arm: Arm, args: argparse.Namespace, seed: int, data: Dict[str, Path], steps: Optional[int] = None
+) -> Dict:
     """The training config (as a dict for :func:`mlsbrn_train.config.config_from_dict`) of one arm/seed."""
+    steps = args.steps if steps is None else steps
     import yaml
     from mlsbrn_train.config import packaged_config
 
@@ -237,13 +265,13 @@ def arm_config(arm: Arm, args: argparse.Namespace, seed: int, data: Dict[str, Pa
     model.update(backbone=args.backbone, fpn_channels=args.fpn, pbc=arm.pbc, rofe=arm.rofe, height=arm.height)
     sched = dict(raw.get("schedule", {}))
     warm = int(sched.get("warmup_iters", 100))
-    sched.update(steps=args.steps, batch_size=2, warmup_iters=min(warm, max(1, args.steps // 5)))
+    sched.update(steps=steps, batch_size=2, warmup_iters=min(warm, max(1, steps // 5)))
     augment = dict(raw.get("data", {}).get("augment", {}))
     return {
         "name": f"{arm.name}-s{seed}",
         "seed": seed,
-        "log_every": max(1, min(20, args.steps)),
-        "ckpt_every": max(1, min(100, args.steps)),
+        "log_every": max(1, min(20, steps)),
+        "ckpt_every": max(1, min(100, steps)),
         "model": model,
         "data": {
             "kind": "coco",
@@ -385,11 +413,14 @@ def machine() -> str:
     return f"{cpu}, {os.cpu_count()} cores, torch {torch.__version__}, Python {platform.python_version()}"
 
 
-def load_results(out: Path, arms: Sequence[str], seeds: Sequence[int]) -> Dict[str, Dict[int, Dict]]:
+def load_results(
+    out: Path, arms: Sequence[str], seeds: Sequence[int], dirs: Optional[Dict[Tuple[str, int], Path]] = None
+) -> Dict[str, Dict[int, Dict]]:
     res: Dict[str, Dict[int, Dict]] = {}
     for a in arms:
         for s in seeds:
-            p = out / "arms" / a / f"s{s}" / "metrics.json"
+            d = dirs[(a, s)] if dirs and (a, s) in dirs else out / "arms" / a / f"s{s}"
+            p = d / "metrics.json"
             if p.is_file():
                 res.setdefault(a, {})[s] = json.loads(p.read_text())
     return res
@@ -413,12 +444,23 @@ CAVEATS = (
 )
 
 
+def budget_text(args: argparse.Namespace, steps: Optional[Dict[str, int]]) -> str:
+    if getattr(args, "budget", "steps") == "steps":
+        return f"{args.steps} steps at batch 2 for every arm (same steps)"
+    per = ", ".join(f"`{k}` {v}" for k, v in (steps or {}).items())
+    return (
+        f"the same epochs for every arm (the paper's protocol): {args.steps} steps at batch 2 on all the "
+        f"images, proportionally fewer on fewer images ({per})"
+    )
+
+
 def render(
     results: Dict[str, Dict[int, Dict]],
     args: argparse.Namespace,
     command: str,
     wall_s: float,
     failed: Sequence[str],
+    steps: Optional[Dict[str, int]] = None,
 ) -> str:
     runs = [r for per in results.values() for r in per.values()]
     n_runs = len(runs)
@@ -433,7 +475,7 @@ def render(
         f"Setup: {args.tiles} training tiles of {args.size} px at {args.gsd} m (`mlsbrn synth` seed {TRAIN_SEED}, "
         f"styles suburb/midrise/mixed, off-nadir 5-38 deg), level splits seed {SPLIT_SEED}, "
         f"{args.test_images} held-out test tiles (seed {TEST_SEED}); config `{args.config}` with backbone "
-        f"{args.backbone}, FPN {args.fpn}; {args.steps} steps at batch 2 for every arm; seeds "
+        f"{args.backbone}, FPN {args.fpn}; {budget_text(args, steps)}; seeds "
         f"{' '.join(map(str, args.seeds))}. Values: mean ± sample std over seeds. F1/P/R in %, strict = one-to-one "
         "matching with every image counted, ref = the MLS-BRN reference code's protocol.",
         "",
@@ -457,8 +499,10 @@ def render(
         "",
         "## Arms",
         "",
-        "| arm | data | PBC | ROFE | height | seeds | " + " | ".join(t for _, _, _, t in METRICS) + " |",
-        "|" + "---|" * (6 + len(METRICS)),
+        "| arm | data | PBC | ROFE | height | steps | seeds | "
+        + " | ".join(t for _, _, _, t in METRICS)
+        + " |",
+        "|" + "---|" * (7 + len(METRICS)),
     ]
     for name in args.arms:
         arm = ARMS[name]
@@ -466,7 +510,8 @@ def render(
         onoff = ["on" if x else "off" for x in (arm.pbc, arm.rofe, arm.height)]
         cells = [agg[k].fmt(scale) for k, _, scale, _ in METRICS]
         lines.append(
-            f"| `{name}` | {arm.label} | {' | '.join(onoff)} | {len(results.get(name, {}))} | {' | '.join(cells)} |"
+            f"| `{name}` | {arm.label} | {' | '.join(onoff)} | {(steps or {}).get(name, args.steps)} | "
+            f"{len(results.get(name, {}))} | {' | '.join(cells)} |"
         )
     lines += [
         "",
@@ -520,7 +565,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tiles", type=int, default=1000, help="training tiles")
     p.add_argument("--size", type=int, default=256, help="tile side, px (multiple of 32)")
     p.add_argument("--gsd", type=float, default=0.5, help="ground sample distance of the tiles, m/px")
-    p.add_argument("--steps", type=int, default=600, help="training steps per arm (batch 2)")
+    p.add_argument("--steps", type=int, default=600, help="training steps per arm (batch 2); see --budget")
+    p.add_argument(
+        "--budget",
+        choices=["steps", "epochs"],
+        default="steps",
+        help="steps: --steps for every arm; epochs: the same epochs for every arm (--steps on all images)",
+    )
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="training seeds (same for every arm)")
     p.add_argument(
         "--config", default="default_30_30_40", help="packaged config name or YAML: model/schedule base"
@@ -550,13 +601,17 @@ def main(argv: Optional[List[str]] = None) -> int:
 
     data = prepare_data(args, out)
     log("data ready")
+    n_images = split_images(data)
+    steps = {name: arm_steps(ARMS[name], args, n_images) for name in args.arms}
+    dirs: Dict[Tuple[str, int], Path] = {}
     jobs = []
     for seed in args.seeds:  # seed-major: a partial run holds comparable arms
         for name in args.arms:
-            run_dir = out / "arms" / name / f"s{seed}"
+            run_dir = run_dir_of(out, name, seed, steps[name], args)
+            dirs[(name, seed)] = run_dir
             run_dir.mkdir(parents=True, exist_ok=True)
             spec = {
-                "config": arm_config(ARMS[name], args, seed, data),
+                "config": arm_config(ARMS[name], args, seed, data, steps[name]),
                 "test": str(data["test"]),
                 "test_images": str(data["test_images"]),
             }
@@ -572,8 +627,8 @@ def main(argv: Optional[List[str]] = None) -> int:
             spec_path.write_text(json.dumps({**spec, "resume": args.resume}, indent=2))
             jobs.append(Job(name, seed, run_dir))
     failed = run_jobs(jobs, max(1, args.parallel), log)
-    results = load_results(out, args.arms, args.seeds)
-    text = render(results, args, command, time.perf_counter() - t0, failed)
+    results = load_results(out, args.arms, args.seeds, dirs)
+    text = render(results, args, command, time.perf_counter() - t0, failed, steps)
     write_doc(Path(args.doc), text)
     print(text)
     log(f"wrote {args.doc}")

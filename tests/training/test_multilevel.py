@@ -105,3 +105,21 @@ def test_doc_rewrite_keeps_the_discussion(ml, tmp_path):
     text = doc.read_text()
     assert text.startswith("# table v2\n") and "table v1" not in text
     assert text.endswith(ml.DISCUSSION_MARKER + "\n\nWhy claim 1 fails.\n")
+
+
+def test_epoch_budget_scales_steps_with_the_arm_images(ml, tmp_path):
+    import argparse
+
+    n = {"oh30": 300, "oh100": 1000, "30_70": 1000, "30_30": 600, "30_30_40": 1000}
+    same = argparse.Namespace(steps=600, budget="steps")
+    epochs = argparse.Namespace(steps=600, budget="epochs")
+    assert {ml.arm_steps(a, same, n) for a in ml.ARMS.values()} == {600}
+    got = {k: ml.arm_steps(a, epochs, n) for k, a in ml.ARMS.items()}
+    assert got["loft_oh30"] == 180 and got["mlsbrn_30_30"] == 360
+    assert got["loft_oh100"] == got["mlsbrn_30_70"] == got["mlsbrn_30_30_40"] == 600
+    # a full-data arm is the same run under both budgets; a shorter one gets its own folder
+    assert ml.run_dir_of(tmp_path, "loft_oh100", 0, 600, epochs) == tmp_path / "arms" / "loft_oh100" / "s0"
+    assert (
+        ml.run_dir_of(tmp_path, "loft_oh30", 1, 180, epochs)
+        == tmp_path / "arms" / "loft_oh30-180steps" / "s1"
+    )
