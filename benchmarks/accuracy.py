@@ -22,9 +22,11 @@ import numpy as np
 from shapely import affinity
 
 from mlsbrn_geo.api import reconstruct
+from mlsbrn_geo.cli.synth import number_or_range
 from mlsbrn_geo.evaluate import FootprintEvaluator
-from mlsbrn_geo.geometry import ViewGeometry
+from mlsbrn_geo.geometry import ANGLE_MODES, ViewGeometry
 from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
+from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
 
 FIRST_SEED = 900_000
 
@@ -49,20 +51,21 @@ def main(argv=None) -> int:
     p.add_argument(
         "--footprint-source",
         default="rofe",
-        choices=["rofe", "roof_offset", "roof_height"],
+        choices=FOOTPRINT_SOURCES,
         help="see reconstruct",
     )
     p.add_argument(
         "--angle-mode",
         default="predicted",
-        choices=["predicted", "metadata", "auto"],
+        choices=ANGLE_MODES,
         help="image angles: the model's (default; what the angle metrics measure) or the scene's metadata",
     )
     p.add_argument("--json", default=None, help="also write the result here")
     args = p.parse_args(argv)
 
     styles = [s for s in args.styles.split(",") if s]
-    lo, hi = (float(v) for v in args.off_nadir.split(","))
+    off = number_or_range(args.off_nadir, "--off-nadir")
+    lo, hi = off if isinstance(off, tuple) else (off, off)
     rng = np.random.default_rng(FIRST_SEED)
     overall = FootprintEvaluator(min_area=500 * args.gsd**2)
     per_style = {s: FootprintEvaluator(min_area=500 * args.gsd**2) for s in styles}

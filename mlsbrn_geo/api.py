@@ -26,12 +26,13 @@ import rasterio
 from . import __version__, geometry
 from .buildings import BuildingOptions, assemble, finalise_tile, shift_roofs_by_height
 from .errors import InputError
-from .geometry import ViewGeometry
+from .geometry import ANGLE_MODES, ViewGeometry
 from .model import OnnxModel, Predictor
 from .progress import CancelToken, ProgressCallback, check, report
 from .raster import RasterSource
 from .regularise import METHODS
 from .tiling import (
+    FOOTPRINT_SOURCES,
     PostParams,
     TileBuildings,
     image_angles,
@@ -46,8 +47,6 @@ PathLike = Union[str, "os.PathLike[str]"]
 DATA_DIR = Path(__file__).resolve().parent / "data"
 DEFAULT_MODEL = DATA_DIR / "models" / "default.onnx"
 SAMPLE_DIR = DATA_DIR / "sample"
-ANGLE_MODES = ("predicted", "metadata", "auto")
-FOOTPRINT_SOURCES = ("rofe", "roof_offset", "roof_height")
 
 
 def default_model_path() -> Path:

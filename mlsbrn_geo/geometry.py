@@ -197,6 +197,11 @@ def gsd_from_transform(transform: Sequence[float]) -> float:
     return float(np.sqrt(abs(np.linalg.det(_linear_part(transform)))))
 
 
+#: Where the image angles come from: the model (PBC), the image metadata / overrides, or metadata when
+#: complete and the model otherwise.
+ANGLE_MODES = ("predicted", "metadata", "auto")
+
+
 # --------------------------------------------------------------------------------------------------
 # Records
 # --------------------------------------------------------------------------------------------------

@@ -24,6 +24,9 @@ from shapely import wkb
 from .model import Predictor, TileDetections
 from .vectorize import masks_to_polygons, tile_to_source, translate
 
+#: Where footprints come from: the ROFE mask, the roof moved back by the predicted offset, or by the
+#: offset that the predicted height and the image's view imply (shifted in the api, once the view is known).
+FOOTPRINT_SOURCES = ("rofe", "roof_offset", "roof_height")
 #: Detections whose box comes this close (tile px) to an inner tile edge are dropped (seen cut).
 EDGE_MARGIN_PX = 1.5
 #: Centres within this margin (model px) outside the core are still kept (duplicates are suppressed).
@@ -233,7 +236,7 @@ class PostParams:
 
     score_threshold: float = 0.5
     mask_threshold: float = 0.5
-    footprint_source: str = "rofe"  # "rofe" | "roof_offset" | "roof_height"
+    footprint_source: str = "rofe"  # one of FOOTPRINT_SOURCES
     max_nodata_fraction: float = 0.5
 
 
@@ -316,7 +319,7 @@ def _vectorise(det: TileDetections, job: TileJob, params: PostParams, res: TileB
         feet = list(roofs)  # the roof outline; shifted once the image's view is known (api)
     else:
         raise ValueError(
-            f"footprint_source {params.footprint_source!r}: use 'rofe', 'roof_offset' or 'roof_height'"
+            f"footprint_source {params.footprint_source!r}: use one of {', '.join(FOOTPRINT_SOURCES)}"
         )
     ok = [k for k in range(len(det)) if feet[k] is not None and roofs[k] is not None]
     if not ok:

@@ -188,13 +188,16 @@ def reproject(geoms: Sequence, src_crs: object, dst_crs: object) -> np.ndarray:
 
 
 def translate(geoms: Sequence, dxdy: np.ndarray) -> np.ndarray:
-    """Translate each geometry by its own (dx, dy)."""
-    out = []
-    for g, (dx, dy) in zip(geoms, np.asarray(dxdy, dtype=np.float64).reshape(-1, 2)):
-        out.append(
-            None if g is None else shapely.transform(g, lambda c, dx=dx, dy=dy: c + np.array([dx, dy]))
-        )
-    return np.asarray(out, dtype=object)
+    """Translate each geometry by its own (dx, dy) (vectorised; ``None`` entries stay ``None``)."""
+    out = np.empty(len(geoms), dtype=object)
+    out[:] = list(geoms)
+    d = np.asarray(dxdy, dtype=np.float64).reshape(-1, 2)
+    ok = ~shapely.is_missing(out)
+    if ok.any():
+        moved = out[ok].copy()
+        coords, index = shapely.get_coordinates(moved, return_index=True)
+        out[ok] = shapely.set_coordinates(moved, coords + d[ok][index])
+    return out
 
 
 def _wkt(crs: object) -> str:

@@ -9,9 +9,11 @@ from pathlib import Path
 from typing import List, Optional
 
 from ..errors import InputError, MlsbrnError
+from ..geometry import ANGLE_MODES
 from ..io_atomic import check_writable
 from ..progress import TqdmProgress
 from ..regularise import METHODS
+from ..tiling import FOOTPRINT_SOURCES
 
 
 def _bands(text: Optional[str]) -> Optional[List[int]]:
@@ -45,14 +47,14 @@ def add_parser(subparsers) -> None:
     p.add_argument("--min-area", type=float, default=10.0, metavar="M2", help="smallest footprint kept, m2")
     p.add_argument(
         "--footprint-source",
-        choices=["rofe", "roof_offset", "roof_height"],
+        choices=FOOTPRINT_SOURCES,
         default="rofe",
         help="footprint from the ROFE mask, the roof shifted back by the predicted offset (roof_offset), or "
         "by the offset implied by the predicted height and the image's view angles (roof_height)",
     )
     p.add_argument(
         "--angle-mode",
-        choices=["auto", "predicted", "metadata"],
+        choices=ANGLE_MODES,
         default="auto",
         help="image angles from the model (predicted), the image metadata, or metadata when present",
     )

@@ -97,25 +97,25 @@ def test_many_buildings_across_seams(tmp_path):
     assert ious.min() > 0.95
 
 
+def _tile(index, footprints, scores, heights, roofs=None, offset=0.0):
+    """A source-space tile result with one constant offset per building."""
+    n = len(footprints)
+    return TileBuildings(
+        index=index,
+        footprints=list(footprints),
+        roofs=list(roofs if roofs is not None else footprints),
+        scores=np.asarray(scores, dtype=float),
+        heights=np.asarray(heights, dtype=float),
+        offsets_model=np.full((n, 2), offset),
+        offsets_src=np.full((n, 2), offset),
+    )
+
+
 def test_merge_suppresses_cross_tile_duplicates_only():
-    a = TileBuildings(
-        index=0,
-        footprints=[box(0, 0, 10, 10), box(11, 0, 20, 10)],
-        roofs=[box(0, 0, 10, 10)] * 2,
-        scores=np.array([0.9, 0.8]),
-        heights=np.array([5.0, 6.0]),
-        offsets_model=np.zeros((2, 2)),
-        offsets_src=np.zeros((2, 2)),
+    a = _tile(
+        0, [box(0, 0, 10, 10), box(11, 0, 20, 10)], [0.9, 0.8], [5.0, 6.0], roofs=[box(0, 0, 10, 10)] * 2
     )
-    b = TileBuildings(
-        index=1,
-        footprints=[box(0.5, 0, 10, 10.5)],
-        roofs=[box(0, 0, 10, 10)],
-        scores=np.array([0.95]),
-        heights=np.array([7.0]),
-        offsets_model=np.zeros((1, 2)),
-        offsets_src=np.zeros((1, 2)),
-    )
+    b = _tile(1, [box(0.5, 0, 10, 10.5)], [0.95], [7.0], roofs=[box(0, 0, 10, 10)])
     m = merge_tiles([a, b])
     assert len(m["footprints"]) == 2
     assert sorted(m["heights"].tolist()) == [6.0, 7.0]  # the higher-scored duplicate wins
@@ -150,15 +150,7 @@ def test_finalise_tile_maps_regularises_and_filters(tmp_path):
     truth = write_scene(tmp_path / "a.tif", size=256, n=2)
     ragged = shapely.Polygon([(10, 10), (40, 10.3), (40.2, 30), (25, 29.7), (10, 30)])
     speck = box(100, 100, 102, 102)  # 4 px at 0.5 m: 1 m2, below min_area_m2
-    r = TileBuildings(
-        index=3,
-        footprints=[ragged, speck],
-        roofs=[ragged, speck],
-        scores=np.array([0.9, 0.8]),
-        heights=np.array([5.0, 6.0]),
-        offsets_model=np.ones((2, 2)),
-        offsets_src=np.ones((2, 2)),
-    )
+    r = _tile(3, [ragged, speck], [0.9, 0.8], [5.0, 6.0], offset=1.0)
     with RasterSource(truth.path) as src:
         finalise_tile(r, src, 0.5, BuildingOptions("right_angles", 1.0, 10.0))
         assert r.space == "work" and len(r) == 1 and r.heights.tolist() == [5.0]
@@ -173,14 +165,6 @@ def test_finalise_tile_maps_regularises_and_filters(tmp_path):
     back = TileBuildings.from_dict(json.loads(json.dumps(r.to_dict())))
     assert back.space == "work" and back.reg_status == r.reg_status
     assert np.allclose(back.anchors_px, r.anchors_px)
-    src_space = TileBuildings(
-        index=4,
-        footprints=[box(0, 0, 10, 10)],
-        roofs=[box(0, 0, 10, 10)],
-        scores=np.array([0.9]),
-        heights=np.array([5.0]),
-        offsets_model=np.zeros((1, 2)),
-        offsets_src=np.zeros((1, 2)),
-    )
+    src_space = _tile(4, [box(0, 0, 10, 10)], [0.9], [5.0])
     with pytest.raises(ValueError, match="different spaces"):
         merge_tiles([r, src_space])
