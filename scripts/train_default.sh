@@ -1,13 +1,15 @@
 #!/usr/bin/env bash
-# The recipe of the shipped default model: generate the training tiles, split them into a 30/30/40 mix of
-# supervision levels (X^OH / X^H / X^N), train, export to ONNX and evaluate on a held-out synthetic split.
-#   bash scripts/train_default.sh [--device cuda]      # resumable: run it again to continue from runs/default/last.pt
+# The recipe of the shipped default model, in two stages on the same generated tiles:
+#   stage 1: default_30_30_40.yaml, a 30/30/40 mix of X^OH / X^H / X^N, from scratch  -> runs/default
+#   stage 2: default_finetune.yaml, a 50/25/25 mix, from stage 1 with new PBC heads  -> runs/default_ft
+# then export to ONNX and evaluate on held-out synthetic scenes.
+#   bash scripts/train_default.sh [--device cuda]      # resumable: run it again to continue either stage
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DEVICE=${1:-}
 [ "$DEVICE" = "--device" ] && DEVICE="--device ${2:-cpu}" || DEVICE=""
 PY=.venv/bin
-CFG=training/mlsbrn_train/configs/default_30_30_40.yaml
+CONFIGS=training/mlsbrn_train/configs
 DATA=runs/synth256
 
 if [ ! -f "$DATA/annotations.json" ]; then
@@ -17,15 +19,22 @@ if [ ! -f "$DATA/annotations.json" ]; then
 fi
 [ -f "$DATA/mix_30_30_40.json" ] || \
   $PY/mlsbrn-train split "$DATA/annotations.json" -o "$DATA/mix_30_30_40.json" --fractions 0.3 0.3 0.4 --seed 0
+[ -f "$DATA/mix_50_25_25.json" ] || \
+  $PY/mlsbrn-train split "$DATA/annotations.json" -o "$DATA/mix_50_25_25.json" --fractions 0.5 0.25 0.25 --seed 0
 
-resume=""
-[ -f runs/default/last.pt ] && resume="--resume"
-# shellcheck disable=SC2086
-$PY/mlsbrn-train train "$CFG" --out runs/default --threads "${THREADS:-2}" $resume $DEVICE
+stage() {  # stage CONFIG OUT
+  local resume=""
+  [ -f "$2/last.pt" ] && resume="--resume"
+  # shellcheck disable=SC2086
+  $PY/mlsbrn-train train "$1" --out "$2" --threads "${THREADS:-2}" $resume $DEVICE
+}
+stage "$CONFIGS/default_30_30_40.yaml" runs/default
+stage "$CONFIGS/default_finetune.yaml" runs/default_ft   # init_from: runs/default/last.pt
+
 # trained on 256 px tiles, exported for 512 px inference tiles (fewer overlaps; see docs/model-card.md)
-$PY/mlsbrn-train export runs/default/last.pt -o runs/default/model.onnx --fp16-weights --overwrite \
-  --model-version "${VERSION:-0.1.0}" --tile-size 512 --max-building-px 160
-$PY/mlsbrn-train evaluate runs/default/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
-  --n 16 --json runs/default/eval.json --overwrite
-$PY/python benchmarks/accuracy.py --model runs/default/model.onnx --json runs/default/accuracy.json
-# ship it: cp runs/default/model.onnx mlsbrn_geo/data/models/default.onnx
+$PY/mlsbrn-train export runs/default_ft/last.pt -o runs/default_ft/model.onnx --fp16-weights --overwrite \
+  --model-version "${VERSION:-0.2.0}" --tile-size 512 --max-building-px 160
+$PY/mlsbrn-train evaluate runs/default_ft/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
+  --n 16 --json runs/default_ft/eval.json --overwrite
+$PY/python benchmarks/accuracy.py --model runs/default_ft/model.onnx --json runs/default_ft/accuracy.json
+# ship it: cp runs/default_ft/model.onnx mlsbrn_geo/data/models/default.onnx

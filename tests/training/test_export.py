@@ -53,7 +53,8 @@ def _parity(model, path, image):
 def trained(tmp_path_factory):
     d = tmp_path_factory.mktemp("exp")
     cfg = TrainConfig(
-        model=ModelConfig(backbone="tiny", fpn_channels=32, anchor_scale=4.0),
+        # rofe_warp: the GridSample of the warped ROFE must export and match too
+        model=ModelConfig(backbone="tiny", fpn_channels=32, anchor_scale=4.0, rofe_warp=True),
         data=DataConfig(tile_size=128),
         schedule=ScheduleConfig(steps=3, batch_size=1, warmup_iters=1),
     )

@@ -217,3 +217,44 @@ def test_images_without_buildings_train(level):
         total = sum(losses.values())
         assert torch.isfinite(total)
         total.backward()
+
+
+def test_pbc_heads_see_per_image_statistics_only_without_groupnorm():
+    """The PBC heads end in a global pool: with GroupNorm before it, two images whose features differ by a
+    per-image scale and shift pool to (almost) the same vector, so every image gets the same angles (the
+    collapse of the first default model); without it the pooled vectors differ."""
+    torch.manual_seed(0)
+    f = torch.randn(1, 32, 32, 32)
+    g = 3.0 * f + 0.5  # the same pattern, another per-image level and contrast
+    for norm in (True, False):
+        for head in (H.OffsetAngleHead(32, 16, 4, norm), H.OffNadirHead(32, 16, 6, norm)):
+            with torch.no_grad():
+                pf, pg = (head.body(x).mean((2, 3)) for x in (f, g))
+            rel = float((pf - pg).norm() / pf.norm())
+            assert (rel < 0.05) if norm else (rel > 0.5), (type(head).__name__, norm, rel)
+    assert isinstance(build_model(ModelConfig(**TINY)).angle_head.body[1], torch.nn.ReLU)
+    assert isinstance(build_model(ModelConfig(**TINY, pbc_norm=True)).angle_head.body[1], torch.nn.GroupNorm)
+
+
+def test_rofe_warp_moves_the_roof_back_by_the_offset_and_trains_the_offset():
+    m = 28
+    roof = torch.zeros(1, 1, m, m)
+    roof[0, 0, 10:16, 14:20] = 1.0  # rows y 10..15, columns x 14..19
+    # roof = footprint + offset: an offset of +6 cells in x and -4 in y puts the footprint at x 8..13, y 14..19
+    enc = torch.tensor([[2 * 6 / m, 2 * -4 / m]])
+    out = H.warp_roof_to_footprint(roof, enc)[0, 0]
+    want = torch.zeros(m, m)
+    want[14:20, 8:14] = 1.0
+    torch.testing.assert_close(out, want, atol=1e-5, rtol=0)
+    # the roof at an encoded offset of (w/2, 0) in px: half the box (14 cells) in x
+    half = H.warp_roof_to_footprint(
+        roof, H.encode_offsets(torch.tensor([[10.0, 0.0]]), torch.tensor([[0, 0, 20.0, 30]]))
+    )
+    assert half[0, 0, 10:16, 0:6].min() > 0.99 and half[0, 0, :, 6:].max() < 1e-5
+    head = H.RofeHead(2, 8, True, warp=True)
+    enc = enc.clone().requires_grad_(True)
+    logits = torch.full((1, 1, m, m), -4.0)
+    logits[0, 0, 10:16, 14:20] = 4.0
+    H.mask_loss(head(enc, logits), want[None], torch.ones(1)).backward()
+    assert enc.grad is not None and float(enc.grad.abs().sum()) > 0
+    assert H.RofeHead(2, 8, True).body[0].in_channels == 3 and head.body[0].in_channels == 4

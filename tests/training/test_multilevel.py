@@ -123,3 +123,17 @@ def test_epoch_budget_scales_steps_with_the_arm_images(ml, tmp_path):
         ml.run_dir_of(tmp_path, "loft_oh30", 1, 180, epochs)
         == tmp_path / "arms" / "loft_oh30-180steps" / "s1"
     )
+
+
+def test_arm_config_pins_the_pbc_norm_the_tables_were_made_with(ml, tmp_path):
+    import argparse
+
+    from mlsbrn_train.config import config_from_dict
+
+    data = {"30_70": tmp_path / "a.json", "images": tmp_path}
+    base = dict(config="default_30_30_40", backbone="tiny", fpn=32, steps=10, size=128, gsd=0.5)
+    arm = ml.ARMS["mlsbrn_30_70"]
+    on = ml.arm_config(arm, argparse.Namespace(**base, pbc_norm="on"), 0, data)
+    off = ml.arm_config(arm, argparse.Namespace(**base, pbc_norm="off"), 0, data)
+    assert config_from_dict(on).model.pbc_norm is True
+    assert config_from_dict(off).model.pbc_norm is False

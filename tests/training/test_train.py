@@ -1,6 +1,7 @@
 """Training loop: every level trains, logs, checkpoints; resume is exact; configs; CLI."""
 
 import csv
+import dataclasses
 import json
 
 import pytest
@@ -16,7 +17,8 @@ from mlsbrn_train.config import (
     load_config,
     packaged_config,
 )
-from mlsbrn_train.train import load_model, lr_lambda, train
+from mlsbrn_train.model import build_model
+from mlsbrn_train.train import init_from_checkpoint, load_model, lr_lambda, train
 from train_fixtures import toy_sample, with_level, write_bonai
 
 from mlsbrn_geo.errors import InputError
@@ -244,3 +246,46 @@ def test_resumed_log_keeps_earlier_rows_when_columns_change(tmp_path):
 def test_evaluate_cli_bad_off_nadir_range_is_explained(capsys):
     assert main(["evaluate", "missing.pt", "--off-nadir", "5,40,7"]) != 0
     assert "give one number or LO,HI" in capsys.readouterr().err
+
+
+def test_init_from_copies_weights_except_skipped_and_changed_heads(tmp_path):
+    train(_cfg(steps=2), tmp_path / "a", source=_source, progress=False)
+    src = torch.load(tmp_path / "a" / "last.pt", weights_only=False)["model"]
+    cfg = _cfg(steps=1)
+    cfg.init_from = str(tmp_path / "a" / "last.pt")
+    cfg.init_skip = ("angle_head.",)
+    cfg.model = dataclasses.replace(TINY, pbc_norm=True)  # the trained run had no GroupNorm in PBC
+    torch.manual_seed(123)
+    model = build_model(cfg.model)
+    fresh = {k: v.clone() for k, v in model.state_dict().items()}
+    rep = init_from_checkpoint(model, cfg.init_from, cfg.init_skip)
+    got = model.state_dict()
+    assert rep["loaded"] and all(torch.equal(got[k], src[k]) for k in rep["loaded"])
+    assert rep["skipped"] and all(k.startswith("angle_head.") for k in rep["skipped"])
+    assert all(torch.equal(got[k], fresh[k]) for k in rep["skipped"] + rep["missing"] + rep["mismatched"])
+    # the nadir head gained GroupNorm layers the checkpoint lacks: those start fresh, the rest of it loads
+    assert any(k.startswith("nadir_head.") for k in rep["missing"])
+    assert any(k.startswith("nadir_head.") for k in rep["loaded"])
+    # train() uses it: after 0 updates at lr 0 the backbone equals the checkpoint's
+    out = tmp_path / "b"
+    train(
+        dataclasses.replace(_cfg(steps=1, lr=0.0), init_from=cfg.init_from),
+        out,
+        source=_source,
+        progress=False,
+    )
+    b = torch.load(out / "last.pt", weights_only=False)["model"]
+    k = next(k for k in b if k.startswith("backbone.") and b[k].dtype.is_floating_point)
+    torch.testing.assert_close(b[k], src[k], rtol=0, atol=1e-6)
+
+
+def test_init_from_missing_checkpoint_is_explained(tmp_path):
+    with pytest.raises(InputError, match="init_from.*not found"):
+        init_from_checkpoint(build_model(TINY), tmp_path / "nope.pt")
+
+
+def test_checkpoint_config_without_pbc_norm_reads_as_trained():
+    """Checkpoints from before ``pbc_norm`` existed were trained with GroupNorm in the PBC heads."""
+    assert config_from_dict({}).model.pbc_norm is False
+    assert config_from_dict({"model": {}}, legacy=True).model.pbc_norm is True
+    assert config_from_dict({"model": {"pbc_norm": False}}, legacy=True).model.pbc_norm is False

@@ -23,6 +23,9 @@ T = TypeVar("T")
 #: Supervision levels, paper section 3.3 (index used in tensors).
 LEVELS = ("OH", "H", "N")
 
+#: Model keys added after checkpoints were first written, with the value those older checkpoints mean.
+LEGACY_MODEL_KEYS: Dict[str, Any] = {"pbc_norm": True}
+
 
 @dataclass
 class LossWeights:
@@ -45,7 +48,12 @@ class ModelConfig:
 
     backbone: str = "resnet18"  # resnet18 | resnet34 | resnet50 | tiny
     norm: str = "gn"  # gn | bn | frozen_bn | none  (backbone norm layer; training from scratch)
-    heads_norm: bool = True  # GroupNorm in the head convolutions
+    heads_norm: bool = True  # GroupNorm in the RoI head convolutions
+    # GroupNorm in the PBC image heads. Off by default: the image heads end in a global average pool, and
+    # a per-image normalisation before it removes the very per-image statistics the angles are read from
+    # (the first default model, trained with it on, predicted one angle for every image). Checkpoints
+    # written before this switch existed had it on (see :data:`LEGACY_MODEL_KEYS`).
+    pbc_norm: bool = False
     fpn_channels: int = 128
     tiny_widths: Tuple[int, int, int, int] = (16, 32, 64, 128)  # only for backbone "tiny"
     anchor_scale: float = 8.0  # anchor side = scale * stride (strides 4, 8, 16, 32, 64)
@@ -66,6 +74,7 @@ class ModelConfig:
     offset_fc: int = 256  # paper 1024
     rofe_convs: int = 2  # paper 8
     rofe_channels: int = 32  # paper 256
+    rofe_warp: bool = False  # ROFE also sees the roof moved back by the offset (heads.warp_roof_to_footprint)
     height_convs: int = 2  # paper 10
     height_channels: int = 64
     height_fc: int = 256
@@ -152,6 +161,12 @@ class TrainConfig:
     log_every: int = 10
     ckpt_every: int = 200
     name: str = "mlsbrn"
+    # Fine-tuning: start from the weights of this checkpoint (path relative to the working directory)
+    # instead of a fresh initialisation; the optimiser, schedule and data position start fresh. Parameters
+    # whose name starts with one of ``init_skip`` (e.g. "angle_head."), or whose shape differs, keep their
+    # fresh initialisation.
+    init_from: Optional[str] = None
+    init_skip: Tuple[str, ...] = ()
 
     def to_dict(self) -> Dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -176,9 +191,19 @@ def _build(cls: Type[T], raw: Mapping[str, Any], where: str) -> T:
     return cls(**kwargs)  # type: ignore[call-arg]
 
 
-def config_from_dict(raw: Mapping[str, Any]) -> TrainConfig:
-    """Build a :class:`TrainConfig`, raising :class:`InputError` on unknown keys or bad values."""
-    cfg = _build(TrainConfig, raw or {}, "config")
+def config_from_dict(raw: Mapping[str, Any], legacy: bool = False) -> TrainConfig:
+    """Build a :class:`TrainConfig`, raising :class:`InputError` on unknown keys or bad values.
+
+    ``legacy=True`` (a config stored in a checkpoint) fills the keys of :data:`LEGACY_MODEL_KEYS` that the
+    stored config lacks with the value the checkpoint was trained with, not today's default.
+    """
+    raw = dict(raw or {})
+    if legacy:
+        model = dict(raw.get("model") or {})
+        for k, v in LEGACY_MODEL_KEYS.items():
+            model.setdefault(k, v)
+        raw["model"] = model
+    cfg = _build(TrainConfig, raw, "config")
     validate(cfg)
     return cfg
 

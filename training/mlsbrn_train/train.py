@@ -116,7 +116,7 @@ def load_model(ckpt_path, device: str = "cpu") -> MLSBRN:
     st = torch.load(p, map_location=device, weights_only=False)
     if not isinstance(st, dict) or st.get("format") != "mlsbrn_train/1":
         raise InputError(f"{p} is not an mlsbrn_train checkpoint")
-    cfg = config_from_dict(st["config"])
+    cfg = config_from_dict(st["config"], legacy=True)
     model = build_model(
         cfg.model, gsd_m=cfg.data.gsd_m if cfg.data.kind == "synthetic" else cfg.data.default_gsd_m
     )
@@ -124,6 +124,38 @@ def load_model(ckpt_path, device: str = "cpu") -> MLSBRN:
     model.cfg_full = cfg  # type: ignore[attr-defined]
     model.train_step = int(st["step"])  # type: ignore[attr-defined]
     return model.eval().to(device)
+
+
+def init_from_checkpoint(model: torch.nn.Module, path, skip=()) -> Dict[str, List[str]]:
+    """Copy the weights of checkpoint ``path`` into ``model`` where names and shapes agree (fine-tuning).
+
+    Parameters and buffers whose name starts with one of ``skip``, that the checkpoint lacks, or whose shape
+    differs keep the model's own (fresh) values. Returns the names ``loaded``, ``skipped`` (by prefix),
+    ``missing`` (not in the checkpoint), ``mismatched`` (shape) and ``unused`` (checkpoint only).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"init_from: checkpoint {p} not found; train it first or fix the path in the config")
+    st = torch.load(p, map_location="cpu", weights_only=False)
+    if not isinstance(st, dict) or st.get("format") != "mlsbrn_train/1":
+        raise InputError(f"init_from: {p} is not an mlsbrn_train checkpoint")
+    src = st["model"]
+    own = model.state_dict()
+    report: Dict[str, List[str]] = {"loaded": [], "skipped": [], "missing": [], "mismatched": []}
+    new = {}
+    for name, value in own.items():
+        if any(name.startswith(pre) for pre in skip):
+            report["skipped"].append(name)
+        elif name not in src:
+            report["missing"].append(name)
+        elif tuple(src[name].shape) != tuple(value.shape):
+            report["mismatched"].append(name)
+        else:
+            new[name] = src[name].to(value.device, value.dtype)
+            report["loaded"].append(name)
+    report["unused"] = [k for k in src if k not in own]
+    model.load_state_dict({**own, **new})
+    return report
 
 
 class ActivityMonitor:
@@ -239,6 +271,14 @@ def train(
         opt.load_state_dict(st["optimizer"])
         sched.load_state_dict(st["scheduler"])
         step = int(st["step"])
+    elif cfg.init_from:
+        rep = init_from_checkpoint(model, cfg.init_from, cfg.init_skip)
+        print(
+            f"init_from {cfg.init_from}: {len(rep['loaded'])} tensors loaded, {len(rep['skipped'])} skipped "
+            f"(prefixes {list(cfg.init_skip)}), {len(rep['missing']) + len(rep['mismatched'])} fresh "
+            f"(missing or other shape), {len(rep['unused'])} unused",
+            flush=True,
+        )
     with atomic_path(out / "config.json", overwrite=True) as tmp:
         tmp.write_text(json.dumps(cfg.to_dict(), indent=2))
     s = cfg.schedule

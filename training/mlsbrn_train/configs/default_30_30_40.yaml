@@ -27,6 +27,7 @@ model:
   height_channels: 64
   height_fc: 256
   pbc_channels: 48
+  pbc_norm: true  # as this stage was trained; stage 2 (default_finetune.yaml) replaces these heads
   detections_per_img: 150
 data:
   kind: coco

@@ -177,23 +177,48 @@ def offset_loss(branch_preds: Tensor, target_encoded: Tensor, w: Tensor) -> Tens
 # --------------------------------------------------------------------------------------------------
 
 
+def warp_roof_to_footprint(roof_prob: Tensor, offset_encoded: Tensor) -> Tensor:
+    """Roof probabilities ``[N, 1, M, M]`` (box frame) moved back by the offset: ``out(p) = roof(p + v)``.
+
+    ``offset_encoded`` is ``(dx / w, dy / h) / 0.5``, which is exactly the offset in the normalised
+    ``[-1, 1]`` coordinates of the box that ``grid_sample`` uses, so no box size is needed. Bilinear,
+    zero outside the box; differentiable in both inputs (the footprint loss also trains the offset).
+    """
+    n, _, m, m2 = roof_prob.shape
+    ys = (torch.arange(m, dtype=roof_prob.dtype, device=roof_prob.device) * 2 + 1) / m - 1
+    xs = (torch.arange(m2, dtype=roof_prob.dtype, device=roof_prob.device) * 2 + 1) / m2 - 1
+    gx = (xs[None, None, :] + offset_encoded[:, 0, None, None]).expand(n, m, m2)
+    gy = (ys[None, :, None] + offset_encoded[:, 1, None, None]).expand(n, m, m2)
+    grid = torch.stack([gx, gy], -1)
+    return F.grid_sample(roof_prob, grid, mode="bilinear", padding_mode="zeros", align_corners=False)
+
+
 class RofeHead(nn.Module):
     """Footprint logits ``[N, 1, M, M]`` from (offset dx, dy broadcast, roof logits): 3 input channels.
 
-    Not detached: its loss also trains the roof mask and offset heads (the ROFE idea).
+    ``warp=True`` adds a 4th channel, the roof probability moved back by the offset
+    (:func:`warp_roof_to_footprint`): a few 3x3 convs see only a few cells around each cell, too little to
+    move a roof by the tens of cells a tall building's offset spans in the 28 x 28 box frame; the warp does
+    the move exactly and the convs only correct it. Not detached: its loss also trains the roof mask and
+    offset heads (the ROFE idea), through the warp too.
     """
 
-    def __init__(self, convs: int, channels: int, norm: bool) -> None:
+    def __init__(self, convs: int, channels: int, norm: bool, warp: bool = False) -> None:
         super().__init__()
-        self.body = conv_stack(3, channels, convs, norm)
-        cin = channels if convs > 0 else 3
-        self.mix = nn.Sequential(nn.Conv2d(cin, channels, 1), nn.ReLU(inplace=True))
+        self.warp = bool(warp)
+        cin = 4 if self.warp else 3
+        self.body = conv_stack(cin, channels, convs, norm)
+        cmix = channels if convs > 0 else cin
+        self.mix = nn.Sequential(nn.Conv2d(cmix, channels, 1), nn.ReLU(inplace=True))
         self.out = nn.Conv2d(channels, 1, 1)
 
     def forward(self, offset_encoded: Tensor, roof_logits: Tensor) -> Tensor:
         n, _, m, m2 = roof_logits.shape
         off = offset_encoded[:, :, None, None].expand(n, 2, m, m2)
-        return self.out(self.mix(self.body(torch.cat([off, roof_logits], 1))))
+        parts = [off, roof_logits]
+        if self.warp:
+            parts.append(warp_roof_to_footprint(torch.sigmoid(roof_logits), offset_encoded))
+        return self.out(self.mix(self.body(torch.cat(parts, 1))))
 
 
 # --------------------------------------------------------------------------------------------------
@@ -245,12 +270,17 @@ class _ImageHead(nn.Module):
         super().__init__()
         strides = [2 if i < n_strided else 1 for i in range(convs)]
         self.body = conv_stack(cin, channels, convs, norm, strides)
+        if not norm:  # He init keeps the signal through a deep stack without normalisation
+            for m in self.body.modules():
+                if isinstance(m, nn.Conv2d):
+                    nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                    nn.init.zeros_(m.bias)
         layers: List[nn.Module] = []
         prev = channels if convs > 0 else cin
         for f in fcs[:-1]:
             layers += [nn.Linear(prev, f), nn.ReLU(inplace=True)]
             prev = f
-        layers.append(nn.Linear(prev, fcs[-1]))
+        layers.append(_small_init(nn.Linear(prev, fcs[-1]), std=0.01))
         self.fc = nn.Sequential(*layers)
 
     def forward(self, x: Tensor) -> Tensor:
@@ -258,13 +288,21 @@ class _ImageHead(nn.Module):
 
 
 class OffsetAngleHead(_ImageHead):
-    """Convs (stride 2) -> global pool -> FC 64 -> FC 16 -> FC 2 -> tanh: (sin, cos) of the offset angle."""
+    """Convs (stride 2) -> global pool -> FC 64 -> FC 16 -> FC 2: (sin, cos) of the offset angle.
+
+    No tanh on the output (the paper has one): in our runs the pre-activations grew to 20-40 within the
+    warm-up, the tanh saturated and its zero gradient froze the head on one angle for every image. The L1
+    loss has a constant gradient and its norm term keeps the vector near unit length; the angle is
+    ``atan2(sin, cos)`` and does not depend on the length, and :meth:`unit` gives the unit vector the
+    exported model outputs.
+    """
 
     def __init__(self, cin: int, channels: int, convs: int = 4, norm: bool = True) -> None:
         super().__init__(cin, channels, convs, convs, (64, 16, 2), norm)
 
-    def forward(self, x: Tensor) -> Tensor:
-        return torch.tanh(super().forward(x))
+    @staticmethod
+    def unit(sincos: Tensor) -> Tensor:
+        return sincos / sincos.norm(dim=-1, keepdim=True).clamp(min=1e-6)
 
 
 class OffNadirHead(_ImageHead):

@@ -82,7 +82,9 @@ class BuildingRoIHeads(RoIHeads):
             if cfg.offset
             else None
         )
-        self.rofe_head = H.RofeHead(cfg.rofe_convs, cfg.rofe_channels, cfg.heads_norm) if cfg.rofe else None
+        self.rofe_head = (
+            H.RofeHead(cfg.rofe_convs, cfg.rofe_channels, cfg.heads_norm, cfg.rofe_warp) if cfg.rofe else None
+        )
         self.height_head = (
             H.HeightHead(c, cfg.height_convs, cfg.height_channels, cfg.height_fc, cfg.heads_norm)
             if cfg.height
@@ -287,10 +289,10 @@ class MLSBRN(nn.Module):
         )
         if cfg.pbc:
             self.angle_head: Optional[nn.Module] = H.OffsetAngleHead(
-                c, cfg.pbc_channels, cfg.pbc_angle_convs, cfg.heads_norm
+                c, cfg.pbc_channels, cfg.pbc_angle_convs, cfg.pbc_norm
             )
             self.nadir_head: Optional[nn.Module] = H.OffNadirHead(
-                c, cfg.pbc_channels, cfg.pbc_nadir_convs, cfg.heads_norm
+                c, cfg.pbc_channels, cfg.pbc_nadir_convs, cfg.pbc_norm
             )
         else:
             self.angle_head = None
@@ -365,7 +367,9 @@ class MLSBRN(nn.Module):
         results = self.roi_heads.forward_infer(features, proposals, image_list.image_sizes, self.gsd_m)
         for i, r in enumerate(results):
             r["off_nadir_tan"] = tan_pred[i : i + 1] if tan_pred is not None else images.new_zeros((1,))
-            r["offset_angle_sincos"] = sincos_pred[i] if sincos_pred is not None else images.new_zeros((2,))
+            r["offset_angle_sincos"] = (
+                H.OffsetAngleHead.unit(sincos_pred[i]) if sincos_pred is not None else images.new_zeros((2,))
+            )
         return results
 
     def _losses(self, image_list, features, targets, tan_pred, sincos_pred) -> Dict[str, Tensor]:
