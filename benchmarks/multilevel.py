@@ -263,7 +263,8 @@ def arm_config(
     raw = yaml.safe_load(base.read_text()) or {}
     model = dict(raw.get("model", {}))
     model.update(backbone=args.backbone, fpn_channels=args.fpn, pbc=arm.pbc, rofe=arm.rofe, height=arm.height)
-    model["pbc_norm"] = getattr(args, "pbc_norm", "on") == "on"
+    legacy = getattr(args, "pbc_heads", "legacy") == "legacy"
+    model.update(pbc_norm=legacy, pbc_angle_tanh=legacy)
     sched = dict(raw.get("schedule", {}))
     warm = int(sched.get("warmup_iters", 100))
     sched.update(steps=steps, batch_size=2, warmup_iters=min(warm, max(1, steps // 5)))
@@ -580,11 +581,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--backbone", default="resnet18", help="resnet18 | resnet34 | resnet50 | tiny")
     p.add_argument("--fpn", type=int, default=64, help="FPN channels")
     p.add_argument(
-        "--pbc-norm",
-        choices=("on", "off"),
-        default="on",
-        help="GroupNorm in the PBC heads: on (default) is how the committed tables were made; off is the fix "
-        "found afterwards (docs/model-card.md), use it with a new --out",
+        "--pbc-heads",
+        choices=("legacy", "fixed"),
+        default="legacy",
+        help="PBC heads with GroupNorm and tanh: legacy (default) is how the committed tables were made; "
+        "fixed is without both, found afterwards (docs/model-card.md); use it with a new --out",
     )
     p.add_argument("--parallel", type=int, default=2, help="arm processes at once (one torch thread each)")
     p.add_argument("--test-images", type=int, default=60, help="held-out synthetic test tiles")

@@ -133,7 +133,7 @@ def test_arm_config_pins_the_pbc_norm_the_tables_were_made_with(ml, tmp_path):
     data = {"30_70": tmp_path / "a.json", "images": tmp_path}
     base = dict(config="default_30_30_40", backbone="tiny", fpn=32, steps=10, size=128, gsd=0.5)
     arm = ml.ARMS["mlsbrn_30_70"]
-    on = ml.arm_config(arm, argparse.Namespace(**base, pbc_norm="on"), 0, data)
-    off = ml.arm_config(arm, argparse.Namespace(**base, pbc_norm="off"), 0, data)
-    assert config_from_dict(on).model.pbc_norm is True
-    assert config_from_dict(off).model.pbc_norm is False
+    on = config_from_dict(ml.arm_config(arm, argparse.Namespace(**base, pbc_heads="legacy"), 0, data)).model
+    off = config_from_dict(ml.arm_config(arm, argparse.Namespace(**base, pbc_heads="fixed"), 0, data)).model
+    assert on.pbc_norm and on.pbc_angle_tanh
+    assert not (off.pbc_norm or off.pbc_angle_tanh)

@@ -23,8 +23,9 @@ T = TypeVar("T")
 #: Supervision levels, paper section 3.3 (index used in tensors).
 LEVELS = ("OH", "H", "N")
 
-#: Model keys added after checkpoints were first written, with the value those older checkpoints mean.
-LEGACY_MODEL_KEYS: Dict[str, Any] = {"pbc_norm": True}
+#: Model keys added after checkpoints were first written, with the value those older checkpoints mean:
+#: a stored config without ``pbc_norm`` predates both PBC changes (GroupNorm and tanh on).
+LEGACY_MODEL_KEYS: Dict[str, Any] = {"pbc_norm": True, "pbc_angle_tanh": True}
 
 
 @dataclass
@@ -54,6 +55,7 @@ class ModelConfig:
     # (the first default model, trained with it on, predicted one angle for every image). Checkpoints
     # written before this switch existed had it on (see :data:`LEGACY_MODEL_KEYS`).
     pbc_norm: bool = False
+    pbc_angle_tanh: bool = False  # tanh on the angle head's (sin, cos): the paper's; saturated in our runs
     fpn_channels: int = 128
     tiny_widths: Tuple[int, int, int, int] = (16, 32, 64, 128)  # only for backbone "tiny"
     anchor_scale: float = 8.0  # anchor side = scale * stride (strides 4, 8, 16, 32, 64)
@@ -198,11 +200,8 @@ def config_from_dict(raw: Mapping[str, Any], legacy: bool = False) -> TrainConfi
     stored config lacks with the value the checkpoint was trained with, not today's default.
     """
     raw = dict(raw or {})
-    if legacy:
-        model = dict(raw.get("model") or {})
-        for k, v in LEGACY_MODEL_KEYS.items():
-            model.setdefault(k, v)
-        raw["model"] = model
+    if legacy and "pbc_norm" not in (raw.get("model") or {}):
+        raw["model"] = {**LEGACY_MODEL_KEYS, **(raw.get("model") or {})}
     cfg = _build(TrainConfig, raw, "config")
     validate(cfg)
     return cfg

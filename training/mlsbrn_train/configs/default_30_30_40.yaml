@@ -27,7 +27,8 @@ model:
   height_channels: 64
   height_fc: 256
   pbc_channels: 48
-  pbc_norm: true  # as this stage was trained; stage 2 (default_finetune.yaml) replaces these heads
+  pbc_norm: true  # as this stage was trained (and with the tanh); stage 2 (default_finetune.yaml) replaces these heads
+  pbc_angle_tanh: true
   detections_per_img: 150
 data:
   kind: coco

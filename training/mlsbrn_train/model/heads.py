@@ -297,8 +297,15 @@ class OffsetAngleHead(_ImageHead):
     exported model outputs.
     """
 
-    def __init__(self, cin: int, channels: int, convs: int = 4, norm: bool = True) -> None:
+    def __init__(
+        self, cin: int, channels: int, convs: int = 4, norm: bool = True, tanh: bool = False
+    ) -> None:
         super().__init__(cin, channels, convs, convs, (64, 16, 2), norm)
+        self.tanh = bool(tanh)  # the paper's (and the first default model's) output
+
+    def forward(self, x: Tensor) -> Tensor:
+        out = super().forward(x)
+        return torch.tanh(out) if self.tanh else out
 
     @staticmethod
     def unit(sincos: Tensor) -> Tensor:
