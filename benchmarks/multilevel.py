@@ -264,7 +264,7 @@ def arm_config(
     model = dict(raw.get("model", {}))
     model.update(backbone=args.backbone, fpn_channels=args.fpn, pbc=arm.pbc, rofe=arm.rofe, height=arm.height)
     legacy = getattr(args, "pbc_heads", "legacy") == "legacy"
-    model.update(pbc_norm=legacy, pbc_angle_tanh=legacy)
+    model.update(pbc_norm=legacy, pbc_angle_tanh=legacy, pbc_leaky=not legacy)
     sched = dict(raw.get("schedule", {}))
     warm = int(sched.get("warmup_iters", 100))
     sched.update(steps=steps, batch_size=2, warmup_iters=min(warm, max(1, steps // 5)))

@@ -233,6 +233,9 @@ def test_pbc_heads_see_per_image_statistics_only_without_groupnorm():
             rel = float((pf - pg).norm() / pf.norm())
             assert (rel < 0.05) if norm else (rel > 0.5), (type(head).__name__, norm, rel)
     assert isinstance(build_model(ModelConfig(**TINY)).angle_head.body[1], torch.nn.ReLU)
+    # no layer of the heads can go all dead: LeakyReLU between the FCs (ReLU as the legacy option)
+    assert isinstance(build_model(ModelConfig(**TINY)).angle_head.fc[3], torch.nn.LeakyReLU)
+    assert type(build_model(ModelConfig(**TINY, pbc_leaky=False)).nadir_head.fc[3]) is torch.nn.ReLU
     assert isinstance(build_model(ModelConfig(**TINY, pbc_norm=True)).angle_head.body[1], torch.nn.GroupNorm)
 
 
@@ -256,5 +259,15 @@ def test_rofe_warp_moves_the_roof_back_by_the_offset_and_trains_the_offset():
     logits = torch.full((1, 1, m, m), -4.0)
     logits[0, 0, 10:16, 14:20] = 4.0
     H.mask_loss(head(enc, logits), want[None], torch.ones(1)).backward()
-    assert enc.grad is not None and float(enc.grad.abs().sum()) > 0
+    assert enc.grad is not None and float(enc.grad.abs().sum()) > 0  # through the broadcast offset channels
     assert H.RofeHead(2, 8, True).body[0].in_channels == 3 and head.body[0].in_channels == 4
+    # the warped channel is a detached hint: with the other input channels cut, no gradient reaches either input
+    with torch.no_grad():
+        head.body[0].weight[:, :3] = 0.0
+    enc.grad = None
+    logits.requires_grad_(True)
+    loss = H.mask_loss(head(enc, logits), want[None], torch.ones(1))
+    assert not loss.requires_grad or all(
+        g is None or float(g.abs().sum()) == 0.0
+        for g in torch.autograd.grad(loss, [enc, logits], allow_unused=True)
+    )

@@ -293,3 +293,4 @@ def test_checkpoint_config_without_pbc_norm_reads_as_trained():
     # written after pbc_norm existed but before pbc_angle_tanh: trained without the tanh
     assert config_from_dict({"model": {"pbc_norm": False}}, legacy=True).model.pbc_angle_tanh is False
     assert config_from_dict({}).model.pbc_angle_tanh is False
+    assert config_from_dict({"model": {}}, legacy=True).model.pbc_leaky is False

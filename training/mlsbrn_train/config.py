@@ -25,7 +25,7 @@ LEVELS = ("OH", "H", "N")
 
 #: Model keys added after checkpoints were first written, with the value those older checkpoints mean:
 #: a stored config without ``pbc_norm`` predates both PBC changes (GroupNorm and tanh on).
-LEGACY_MODEL_KEYS: Dict[str, Any] = {"pbc_norm": True, "pbc_angle_tanh": True}
+LEGACY_MODEL_KEYS: Dict[str, Any] = {"pbc_norm": True, "pbc_angle_tanh": True, "pbc_leaky": False}
 
 
 @dataclass
@@ -56,6 +56,7 @@ class ModelConfig:
     # written before this switch existed had it on (see :data:`LEGACY_MODEL_KEYS`).
     pbc_norm: bool = False
     pbc_angle_tanh: bool = False  # tanh on the angle head's (sin, cos): the paper's; saturated in our runs
+    pbc_leaky: bool = True  # LeakyReLU between the PBC heads' FCs (ReLU: the 16-unit layer died)
     fpn_channels: int = 128
     tiny_widths: Tuple[int, int, int, int] = (16, 32, 64, 128)  # only for backbone "tiny"
     anchor_scale: float = 8.0  # anchor side = scale * stride (strides 4, 8, 16, 32, 64)

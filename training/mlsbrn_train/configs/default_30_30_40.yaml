@@ -29,6 +29,7 @@ model:
   pbc_channels: 48
   pbc_norm: true  # as this stage was trained (and with the tanh); stage 2 (default_finetune.yaml) replaces these heads
   pbc_angle_tanh: true
+  pbc_leaky: false
   detections_per_img: 150
 data:
   kind: coco

@@ -47,7 +47,7 @@ data:
   augment:
     scale_jitter: [0.85, 1.2]
 schedule:
-  steps: 5000
+  steps: 4500
   batch_size: 2
   lr: 0.005
   warmup_iters: 200

@@ -199,8 +199,10 @@ class RofeHead(nn.Module):
     ``warp=True`` adds a 4th channel, the roof probability moved back by the offset
     (:func:`warp_roof_to_footprint`): a few 3x3 convs see only a few cells around each cell, too little to
     move a roof by the tens of cells a tall building's offset spans in the 28 x 28 box frame; the warp does
-    the move exactly and the convs only correct it. Not detached: its loss also trains the roof mask and
-    offset heads (the ROFE idea), through the warp too.
+    the move exactly and the convs only correct it. The warped channel is computed from detached inputs:
+    through it, the footprint loss of X^H / X^N images (which have no roof loss) could pull the roof masks
+    onto the footprints; the per-building offsets got worse in our first run with it. The other channels
+    are not detached: the ROFE loss still trains the roof mask and offset heads through them (the ROFE idea).
     """
 
     def __init__(self, convs: int, channels: int, norm: bool, warp: bool = False) -> None:
@@ -216,8 +218,8 @@ class RofeHead(nn.Module):
         n, _, m, m2 = roof_logits.shape
         off = offset_encoded[:, :, None, None].expand(n, 2, m, m2)
         parts = [off, roof_logits]
-        if self.warp:
-            parts.append(warp_roof_to_footprint(torch.sigmoid(roof_logits), offset_encoded))
+        if self.warp:  # a geometric hint: detached, so that it cannot pull the roof onto the footprint
+            parts.append(warp_roof_to_footprint(torch.sigmoid(roof_logits.detach()), offset_encoded.detach()))
         return self.out(self.mix(self.body(torch.cat(parts, 1))))
 
 
@@ -266,7 +268,20 @@ def height_loss(pred: Tensor, target: Tensor, w: Tensor) -> Tensor:
 
 
 class _ImageHead(nn.Module):
-    def __init__(self, cin: int, channels: int, convs: int, n_strided: int, fcs: Sequence[int], norm: bool):
+    """Strided convs -> global average pool -> FCs. ``leaky``: LeakyReLU(0.1) between the FCs; with ReLU
+    the 16-unit layer of the angle head went all dead within 750 steps in our runs (one angle for every
+    image), and a dead layer never recovers."""
+
+    def __init__(
+        self,
+        cin: int,
+        channels: int,
+        convs: int,
+        n_strided: int,
+        fcs: Sequence[int],
+        norm: bool,
+        leaky: bool = False,
+    ):
         super().__init__()
         strides = [2 if i < n_strided else 1 for i in range(convs)]
         self.body = conv_stack(cin, channels, convs, norm, strides)
@@ -278,7 +293,8 @@ class _ImageHead(nn.Module):
         layers: List[nn.Module] = []
         prev = channels if convs > 0 else cin
         for f in fcs[:-1]:
-            layers += [nn.Linear(prev, f), nn.ReLU(inplace=True)]
+            act: nn.Module = nn.LeakyReLU(0.1, inplace=True) if leaky else nn.ReLU(inplace=True)
+            layers += [nn.Linear(prev, f), act]
             prev = f
         layers.append(_small_init(nn.Linear(prev, fcs[-1]), std=0.01))
         self.fc = nn.Sequential(*layers)
@@ -298,9 +314,15 @@ class OffsetAngleHead(_ImageHead):
     """
 
     def __init__(
-        self, cin: int, channels: int, convs: int = 4, norm: bool = True, tanh: bool = False
+        self,
+        cin: int,
+        channels: int,
+        convs: int = 4,
+        norm: bool = True,
+        tanh: bool = False,
+        leaky: bool = False,
     ) -> None:
-        super().__init__(cin, channels, convs, convs, (64, 16, 2), norm)
+        super().__init__(cin, channels, convs, convs, (64, 16, 2), norm, leaky)
         self.tanh = bool(tanh)  # the paper's (and the first default model's) output
 
     def forward(self, x: Tensor) -> Tensor:
@@ -315,8 +337,10 @@ class OffsetAngleHead(_ImageHead):
 class OffNadirHead(_ImageHead):
     """Strided convs -> global pool -> FCs -> tan(off-nadir) ``[B]``."""
 
-    def __init__(self, cin: int, channels: int, convs: int = 8, norm: bool = True) -> None:
-        super().__init__(cin, channels, convs, min(convs, 4), (64, 16, 1), norm)
+    def __init__(
+        self, cin: int, channels: int, convs: int = 8, norm: bool = True, leaky: bool = False
+    ) -> None:
+        super().__init__(cin, channels, convs, min(convs, 4), (64, 16, 1), norm, leaky)
 
     def forward(self, x: Tensor) -> Tensor:
         return super().forward(x)[:, 0]

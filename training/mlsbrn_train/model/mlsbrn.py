@@ -289,10 +289,10 @@ class MLSBRN(nn.Module):
         )
         if cfg.pbc:
             self.angle_head: Optional[nn.Module] = H.OffsetAngleHead(
-                c, cfg.pbc_channels, cfg.pbc_angle_convs, cfg.pbc_norm, cfg.pbc_angle_tanh
+                c, cfg.pbc_channels, cfg.pbc_angle_convs, cfg.pbc_norm, cfg.pbc_angle_tanh, cfg.pbc_leaky
             )
             self.nadir_head: Optional[nn.Module] = H.OffNadirHead(
-                c, cfg.pbc_channels, cfg.pbc_nadir_convs, cfg.pbc_norm
+                c, cfg.pbc_channels, cfg.pbc_nadir_convs, cfg.pbc_norm, cfg.pbc_leaky
             )
         else:
             self.angle_head = None
