@@ -182,7 +182,7 @@ def warp_roof_to_footprint(roof_prob: Tensor, offset_encoded: Tensor) -> Tensor:
 
     ``offset_encoded`` is ``(dx / w, dy / h) / 0.5``, which is exactly the offset in the normalised
     ``[-1, 1]`` coordinates of the box that ``grid_sample`` uses, so no box size is needed. Bilinear,
-    zero outside the box; differentiable in both inputs (the footprint loss also trains the offset).
+    zero outside the box; differentiable in both inputs (:class:`RofeHead` passes detached ones).
     """
     n, _, m, m2 = roof_prob.shape
     ys = (torch.arange(m, dtype=roof_prob.dtype, device=roof_prob.device) * 2 + 1) / m - 1
