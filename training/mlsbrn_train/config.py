@@ -24,7 +24,7 @@ T = TypeVar("T")
 LEVELS = ("OH", "H", "N")
 
 #: Model keys added after checkpoints were first written, with the value those older checkpoints mean:
-#: a stored config without ``pbc_norm`` predates both PBC changes (GroupNorm and tanh on).
+#: a stored config without ``pbc_norm`` predates all three PBC changes (it had GroupNorm, tanh and ReLU).
 LEGACY_MODEL_KEYS: Dict[str, Any] = {"pbc_norm": True, "pbc_angle_tanh": True, "pbc_leaky": False}
 
 
