@@ -584,8 +584,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--pbc-heads",
         choices=("legacy", "fixed"),
         default="legacy",
-        help="PBC heads with GroupNorm and tanh: legacy (default) is how the committed tables were made; "
-        "fixed is without both, found afterwards (docs/model-card.md); use it with a new --out",
+        help="PBC heads with GroupNorm, tanh and ReLU: legacy (default) is how the committed tables were made; "
+        "fixed is without the norm and the tanh and with LeakyReLU (docs/training.md); use it with a new --out",
     )
     p.add_argument("--parallel", type=int, default=2, help="arm processes at once (one torch thread each)")
     p.add_argument("--test-images", type=int, default=60, help="held-out synthetic test tiles")

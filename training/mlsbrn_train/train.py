@@ -108,14 +108,23 @@ def save_checkpoint(path: Path, model, opt, sched, step: int, cfg: TrainConfig) 
         torch.save(state, tmp)
 
 
-def load_model(ckpt_path, device: str = "cpu") -> MLSBRN:
-    """Model (eval mode) and its config from a checkpoint written by :func:`train`."""
-    p = Path(ckpt_path)
+def read_checkpoint(path, device: str = "cpu", prefix: str = "", hint: str = "") -> Dict:
+    """The state dict of a checkpoint written by :func:`train`; a clear error if it is missing or foreign.
+
+    ``prefix`` starts the error messages (e.g. ``"init_from: "``), ``hint`` ends the not-found one.
+    """
+    p = Path(path)
     if not p.is_file():
-        raise InputError(f"checkpoint {p} not found")
+        raise InputError(f"{prefix}checkpoint {p} not found{hint}")
     st = torch.load(p, map_location=device, weights_only=False)
     if not isinstance(st, dict) or st.get("format") != "mlsbrn_train/1":
-        raise InputError(f"{p} is not an mlsbrn_train checkpoint")
+        raise InputError(f"{prefix}{p} is not an mlsbrn_train checkpoint")
+    return st
+
+
+def load_model(ckpt_path, device: str = "cpu") -> MLSBRN:
+    """Model (eval mode) and its config from a checkpoint written by :func:`train`."""
+    st = read_checkpoint(ckpt_path, device)
     cfg = config_from_dict(st["config"], legacy=True)
     model = build_model(
         cfg.model, gsd_m=cfg.data.gsd_m if cfg.data.kind == "synthetic" else cfg.data.default_gsd_m
@@ -133,12 +142,7 @@ def init_from_checkpoint(model: torch.nn.Module, path, skip=()) -> Dict[str, Lis
     differs keep the model's own (fresh) values. Returns the names ``loaded``, ``skipped`` (by prefix),
     ``missing`` (not in the checkpoint), ``mismatched`` (shape) and ``unused`` (checkpoint only).
     """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"init_from: checkpoint {p} not found; train it first or fix the path in the config")
-    st = torch.load(p, map_location="cpu", weights_only=False)
-    if not isinstance(st, dict) or st.get("format") != "mlsbrn_train/1":
-        raise InputError(f"init_from: {p} is not an mlsbrn_train checkpoint")
+    st = read_checkpoint(path, prefix="init_from: ", hint="; train it first or fix the path in the config")
     src = st["model"]
     own = model.state_dict()
     report: Dict[str, List[str]] = {"loaded": [], "skipped": [], "missing": [], "mismatched": []}
