@@ -53,8 +53,19 @@ def _parity(model, path, image):
 def trained(tmp_path_factory):
     d = tmp_path_factory.mktemp("exp")
     cfg = TrainConfig(
-        # rofe_warp: the GridSample of the warped ROFE must export and match too
-        model=ModelConfig(backbone="tiny", fpn_channels=32, anchor_scale=4.0, rofe_warp=True),
+        # rofe_warp: the GridSample of the warped ROFE must export and match too; the offset field with
+        # the image angle and the per-building offsets taken from it (RoIAlign of the field) and
+        # projected onto that angle as well
+        model=ModelConfig(
+            backbone="tiny",
+            fpn_channels=32,
+            anchor_scale=4.0,
+            rofe_warp=True,
+            offset_field=True,
+            offset_field_channels=16,
+            offset_field_rois=True,
+            offset_project=True,
+        ),
         data=DataConfig(tile_size=128),
         schedule=ScheduleConfig(steps=3, batch_size=1, warmup_iters=1),
     )

@@ -14,6 +14,8 @@ from typing import List, Optional
 from mlsbrn_geo.cli import run_command
 from mlsbrn_geo.errors import InputError
 
+from .config import parse_inference_options
+
 
 def _set_threads(n: Optional[int]) -> None:
     if n:
@@ -50,6 +52,7 @@ def _cmd_evaluate(args) -> int:
         score_threshold=args.score_threshold,
         styles=[v.strip() for v in args.styles.split(",") if v.strip()],
         off_nadir_deg=_range(args.off_nadir, "--off-nadir"),
+        inference=parse_inference_options(args.inference),
         device=args.device,
         json_out=args.json,
         overwrite=args.overwrite,
@@ -77,6 +80,7 @@ def _cmd_export(args) -> int:
         fp16_weights=args.fp16_weights,
         tile_size=args.tile_size,
         max_building_px=args.max_building_px,
+        inference=parse_inference_options(args.inference),
     )
     print(
         f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
@@ -97,6 +101,17 @@ def _cmd_split(args) -> int:
     )
     print(json.dumps(counts))
     return 0
+
+
+def _add_inference_option(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument(
+        "--inference",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="inference-only model option of a checkpoint, repeatable: offset_field_angle, offset_field_rois, "
+        "offset_project (true/false)",
+    )
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -139,6 +154,7 @@ def build_parser() -> argparse.ArgumentParser:
     e.add_argument("--overwrite", action="store_true")
     e.add_argument("--quiet", action="store_true")
     e.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    _add_inference_option(e)
     e.set_defaults(func=_cmd_evaluate)
 
     x = sub.add_parser("export", help="export a checkpoint to the mlsbrn ONNX contract")
@@ -163,6 +179,7 @@ def build_parser() -> argparse.ArgumentParser:
         default=None,
         help="largest building box incl. its roof offset, px; sets the core's tile overlap (default: tile/2)",
     )
+    _add_inference_option(x)
     x.set_defaults(func=_cmd_export)
 
     s = sub.add_parser("split", help="make BN_30/70 or 30/30/40 supervision-level splits of a COCO file")

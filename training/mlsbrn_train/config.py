@@ -14,7 +14,7 @@ import dataclasses
 import json
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Tuple, Type, TypeVar
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Type, TypeVar
 
 from mlsbrn_geo.errors import InputError
 
@@ -41,6 +41,7 @@ class LossWeights:
     offset_angle: float = 8.0  # alpha7
     rofe: float = 1.0
     angle_norm: float = 0.1  # lambda1
+    offset_field: float = 1.0  # the dense offset field (not in the paper)
 
 
 @dataclass
@@ -83,6 +84,20 @@ class ModelConfig:
     height_fc: int = 256
     pbc_channels: int = 64
     pbc_angle_convs: int = 4
+    # Dense offset field (not in the paper; heads.OffsetFieldHead): on the stride-4 FPN level, per cell the
+    # offset of the building whose roof covers it, and a roof logit; every roof cell of an X^OH image is a
+    # training sample. ``offset_field_angle``: the image offset angle is the roof-weighted mean of the
+    # field (the PBC angle head's output is replaced). ``offset_field_rois``: per-building offsets are the
+    # field's roof-mask-weighted mean over the building box (the RoI offset head's output is replaced).
+    offset_field: bool = False
+    offset_field_channels: int = 64
+    offset_field_dilations: Tuple[int, ...] = (1, 2, 4, 8)
+    offset_field_angle: bool = True
+    offset_field_rois: bool = False
+    # Inference: per-building offsets projected onto the image offset direction (the field's when
+    # offset_field_angle, else the PBC angle head's); negative lengths become 0. All roofs of an image
+    # lean the same way (eq. 1), so only the length is left to each building.
+    offset_project: bool = False
     pbc_nadir_convs: int = 6  # paper 8
     mask_size: int = 28
     score_thresh: float = 0.05
@@ -131,6 +146,9 @@ class DataConfig:
     annotations: Optional[str] = None
     images: Optional[str] = None
     default_gsd_m: float = 0.6
+    # only the images of these supervision levels ("OH", "H", "N"); empty: all. For a stage that trains
+    # heads only one level supervises (e.g. the offset field: X^OH).
+    levels: Tuple[str, ...] = ()
     num_workers: int = 0
     augment: AugmentConfig = field(default_factory=AugmentConfig)
 
@@ -170,6 +188,12 @@ class TrainConfig:
     # fresh initialisation.
     init_from: Optional[str] = None
     init_skip: Tuple[str, ...] = ()
+    # Train only the parameters whose name starts with one of these prefixes (e.g. "offset_field_head.");
+    # all others are frozen. Empty: everything trains.
+    train_only: Tuple[str, ...] = ()
+    # Compute only these loss terms (names as in losses.csv, e.g. "offset_field"); empty: all. When no
+    # detection term is listed, the RPN and RoI heads are skipped in training (a frozen-trunk stage).
+    loss_terms: Tuple[str, ...] = ()
 
     def to_dict(self) -> Dict[str, Any]:
         return json.loads(json.dumps(dataclasses.asdict(self)))
@@ -241,6 +265,42 @@ def list_packaged() -> List[str]:
     return sorted(p.stem for p in (Path(__file__).parent / "configs").glob("*.yaml"))
 
 
+#: ModelConfig keys that change inference only (no parameter shapes, no training loss): a checkpoint can
+#: be evaluated and exported with other values (``mlsbrn-train export/evaluate --inference KEY=VALUE``).
+INFERENCE_KEYS = ("offset_field_angle", "offset_field_rois", "offset_project")
+
+
+def parse_inference_options(items: Sequence[str]) -> Dict[str, bool]:
+    """``["offset_project=true", ...]`` -> ``{"offset_project": True, ...}``; a clear error otherwise."""
+    out: Dict[str, bool] = {}
+    for item in items:
+        key, sep, value = str(item).partition("=")
+        key, value = key.strip(), value.strip().lower()
+        if not sep or key not in INFERENCE_KEYS:
+            raise InputError(
+                f"--inference {item!r}: give KEY=VALUE with KEY one of {', '.join(INFERENCE_KEYS)}"
+            )
+        if value not in ("true", "false", "on", "off", "1", "0", "yes", "no"):
+            raise InputError(f"--inference {item!r}: the value must be true or false")
+        out[key] = value in ("true", "on", "1", "yes")
+    return out
+
+
+def apply_inference_options(model_cfg: ModelConfig, options: Mapping[str, bool]) -> None:
+    """Set inference-only keys (:data:`INFERENCE_KEYS`) on ``model_cfg`` in place, then re-validate."""
+    for key, value in options.items():
+        if key not in INFERENCE_KEYS:
+            raise InputError(f"{key} is not an inference-only model key ({', '.join(INFERENCE_KEYS)})")
+        setattr(model_cfg, key, bool(value))
+    if model_cfg.offset_field_rois and not (model_cfg.offset_field and model_cfg.roof_mask):
+        raise InputError("offset_field_rois needs a model with the offset field (model.offset_field)")
+
+
+#: Loss terms the model can compute (names of ``losses.csv`` columns); :attr:`TrainConfig.loss_terms`.
+DETECTION_TERMS = ("rpn_objectness", "rpn_box", "box_cls", "box_reg", "roof_mask", "offset", "rofe", "height")
+LOSS_TERMS = DETECTION_TERMS + ("off_nadir", "offset_angle", "offset_field")
+
+
 def validate(cfg: TrainConfig) -> None:
     m, d, s = cfg.model, cfg.data, cfg.schedule
     problems = []
@@ -258,5 +318,17 @@ def validate(cfg: TrainConfig) -> None:
         problems.append("schedule.batch_size and schedule.steps must be >= 1")
     if len(m.pseudo_n_enlarge) != 2:
         problems.append("model.pseudo_n_enlarge must be [w_factor, h_factor]")
+    if set(d.levels) - {"OH", "H", "N"}:
+        problems.append(f"data.levels {list(d.levels)}: use OH, H and/or N")
+    if d.levels and d.kind != "coco":
+        problems.append("data.levels needs data.kind: coco (generated tiles carry every level)")
+    if m.offset_field and (not m.offset_field_dilations or min(m.offset_field_dilations) < 1):
+        problems.append("model.offset_field_dilations must be a list of dilations >= 1, e.g. [1, 2, 4, 8]")
+    if m.offset_field_rois and not (m.offset_field and m.roof_mask):
+        problems.append("model.offset_field_rois needs model.offset_field and model.roof_mask")
+    known_terms = set(LOSS_TERMS)
+    bad = sorted(set(cfg.loss_terms) - known_terms)
+    if bad:
+        problems.append(f"loss_terms {bad} unknown (known: {sorted(known_terms)})")
     if problems:
         raise InputError("invalid training config: " + "; ".join(problems))

@@ -89,14 +89,16 @@ def footprints_from_outputs(
 class TorchPredictor:
     """Checkpoint -> contract outputs (numpy) for one image ``[H, W, 3]`` uint8."""
 
-    def __init__(self, ckpt, device: str = "cpu", tile_size: Optional[int] = None) -> None:
+    def __init__(
+        self, ckpt, device: str = "cpu", tile_size: Optional[int] = None, inference: Optional[Dict] = None
+    ) -> None:
         import torch
 
         from .export import scale_limits_to_tile
         from .train import load_model
 
         self.torch = torch
-        self.model = load_model(ckpt, device)
+        self.model = load_model(ckpt, device, inference)
         self.device = device
         cfg = self.model.cfg_full  # type: ignore[attr-defined]
         self.tile_size = int(tile_size or cfg.data.tile_size)
@@ -129,12 +131,21 @@ class OnnxPredictor:
         return dict(zip(OUTPUT_NAMES, res))
 
 
-def load_predictor(path, device: str = "cpu", tile_size: Optional[int] = None):
-    """A checkpoint (``.pt``, run at ``tile_size``, default its training tile) or an exported ``.onnx``."""
+def load_predictor(
+    path, device: str = "cpu", tile_size: Optional[int] = None, inference: Optional[Dict] = None
+):
+    """A checkpoint (``.pt``, run at ``tile_size``, default its training tile, with ``inference`` options)
+    or an exported ``.onnx`` (its options were fixed at export)."""
     p = Path(path)
     if not p.is_file():
         raise InputError(f"model {p} not found; pass a checkpoint (.pt) or an exported model (.onnx)")
-    return OnnxPredictor(p) if p.suffix == ".onnx" else TorchPredictor(p, device, tile_size)
+    if p.suffix == ".onnx":
+        if inference:
+            raise InputError(
+                "--inference applies to a checkpoint (.pt); an ONNX model has its options built in"
+            )
+        return OnnxPredictor(p)
+    return TorchPredictor(p, device, tile_size, inference)
 
 
 def evaluate_samples(
@@ -206,6 +217,7 @@ def evaluate_model(
     progress: bool = True,
     styles: Sequence[str] = ("suburb", "midrise"),
     off_nadir_deg: Tuple[float, float] = (10.0, 35.0),
+    inference: Optional[Dict] = None,
 ) -> Dict[str, object]:
     """Evaluate on a COCO file (``data``) or on ``n_synthetic`` generated test scenes (seed ``seed``).
 
@@ -216,7 +228,7 @@ def evaluate_model(
         from mlsbrn_geo.io_atomic import check_writable
 
         check_writable(json_out, overwrite)
-    pred = load_predictor(model_path, device, tile_size)
+    pred = load_predictor(model_path, device, tile_size, inference)
     if data:
         from .data.coco import CocoBuildings
 

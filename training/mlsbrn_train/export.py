@@ -13,7 +13,7 @@ import copy
 import io
 import warnings
 from pathlib import Path
-from typing import Optional, Tuple
+from typing import Dict, Optional, Tuple
 
 import numpy as np
 import torch
@@ -24,6 +24,7 @@ from mlsbrn_geo.errors import OutputError
 from mlsbrn_geo.io_atomic import atomic_path, check_writable
 
 from . import __version__
+from .config import INFERENCE_KEYS
 from .model import MLSBRN
 from .model.mlsbrn import count_parameters
 
@@ -89,7 +90,9 @@ def metadata_for(
                 "offset_convs": m.offset_convs,
                 "rofe_convs": m.rofe_convs,
                 "height_convs": m.height_convs,
+                "offset_field": m.offset_field,
             },
+            "inference": {k: bool(getattr(m, k)) for k in INFERENCE_KEYS},
             "opset": OPSET,
         },
     )
@@ -207,11 +210,13 @@ def export_onnx(
     fp16_weights: bool = False,
     tile_size: Optional[int] = None,
     max_building_px: Optional[int] = None,
+    inference: Optional[Dict[str, bool]] = None,
 ) -> ModelMetadata:
-    """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`)."""
+    """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`;
+    ``inference`` overrides inference-only model keys, see :data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
     from .train import load_model
 
-    model = load_model(checkpoint, "cpu")
+    model = load_model(checkpoint, "cpu", inference)
     return export_model(
         model,
         model.cfg_full,

@@ -43,6 +43,7 @@ GATES: Dict[str, Tuple[str, ...]] = {
     "height": ("OH", "H"),
     "off_nadir": ("OH",),
     "offset_angle": ("OH",),
+    "offset_field": ("OH",),
 }
 
 

@@ -13,7 +13,7 @@ import random
 import time
 import warnings
 from pathlib import Path
-from typing import Callable, Dict, List, Optional
+from typing import Callable, Dict, List, Mapping, Optional
 
 import numpy as np
 import torch
@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from mlsbrn_geo.errors import InputError
 from mlsbrn_geo.io_atomic import atomic_path
 
-from .config import TrainConfig, config_from_dict
+from .config import TrainConfig, apply_inference_options, config_from_dict
 from .data.stream import EpochPermutation, TrainStream
 from .data.targets import collate
 from .model import MLSBRN, build_model
@@ -47,8 +47,13 @@ def make_source(cfg: TrainConfig):
     from .data.coco import CocoBuildings
 
     ds = CocoBuildings(d.annotations, d.images, d.default_gsd_m)
-    perm = EpochPermutation(len(ds), cfg.seed)
-    return lambda i: ds[perm(i)]
+    index = list(range(len(ds)))
+    if d.levels:
+        index = [i for i in index if ds.level(i) in d.levels]
+        if not index:
+            raise InputError(f"data.levels {list(d.levels)}: {d.annotations} has no image of these levels")
+    perm = EpochPermutation(len(index), cfg.seed)
+    return lambda i: ds[index[perm(i)]]
 
 
 def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
@@ -63,6 +68,22 @@ def lr_lambda(cfg: TrainConfig) -> Callable[[int], float]:
         return warm * s.gamma ** sum(it >= m for m in milestones)
 
     return f
+
+
+def freeze_except(model: torch.nn.Module, prefixes) -> int:
+    """Freeze every parameter whose name starts with none of ``prefixes``; returns how many still train.
+
+    Raises :class:`InputError` when no parameter matches (a misspelt prefix would train nothing)."""
+    prefixes = tuple(prefixes)
+    n_on = 0
+    for name, p in model.named_parameters():
+        on = name.startswith(prefixes)
+        p.requires_grad_(on)
+        n_on += int(on)
+    if n_on == 0:
+        top = sorted({n.split(".")[0] + "." for n, _ in model.named_parameters()})
+        raise InputError(f"train_only {list(prefixes)} matches no parameter; the model's modules are {top}")
+    return n_on
 
 
 def make_optimizer(model: torch.nn.Module, cfg: TrainConfig):
@@ -122,10 +143,13 @@ def read_checkpoint(path, device: str = "cpu", prefix: str = "", hint: str = "")
     return st
 
 
-def load_model(ckpt_path, device: str = "cpu") -> MLSBRN:
-    """Model (eval mode) and its config from a checkpoint written by :func:`train`."""
+def load_model(ckpt_path, device: str = "cpu", inference: Optional[Mapping[str, bool]] = None) -> MLSBRN:
+    """Model (eval mode) and its config from a checkpoint written by :func:`train`; ``inference`` overrides
+    inference-only model keys (:data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
     st = read_checkpoint(ckpt_path, device)
     cfg = config_from_dict(st["config"], legacy=True)
+    if inference:
+        apply_inference_options(cfg.model, inference)
     model = build_model(
         cfg.model, gsd_m=cfg.data.gsd_m if cfg.data.kind == "synthetic" else cfg.data.default_gsd_m
     )
@@ -264,6 +288,12 @@ def train(
     seed_everything(cfg.seed)
     gsd = cfg.data.gsd_m if cfg.data.kind == "synthetic" else cfg.data.default_gsd_m
     model = build_model(cfg.model, gsd_m=gsd).to(device)
+    if cfg.train_only:
+        n_on = freeze_except(model, cfg.train_only)
+        print(
+            f"train_only {list(cfg.train_only)}: {n_on} parameter tensors train, the rest is frozen",
+            flush=True,
+        )
     opt, sched = make_optimizer(model, cfg)
     step = 0
     ckpt = out / CKPT_NAME
@@ -326,7 +356,7 @@ def train(
             images, targets = next(it)
             images = images.to(device)
             targets = [{k: v.to(device) for k, v in t.items()} for t in targets]
-            losses = model(images, targets)
+            losses = model(images, targets, cfg.loss_terms)
             total = sum(losses.values())
             opt.zero_grad(set_to_none=True)
             if torch.isfinite(total):

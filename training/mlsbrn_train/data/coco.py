@@ -169,13 +169,17 @@ class CocoBuildings:
             name=str(rec.get("file_name", i)),
         )
 
+    def level(self, i: int) -> str:
+        """Supervision level of image ``i`` ("OH", "H" or "N") from its annotations, without reading it."""
+        usable = [a for a in self.annotations(i) if not (a.get("iscrowd", 0) or a.get("ignore_flag", 0))]
+        off = all(a.get("offset") is not None for a in usable)
+        h = all(a.get("building_height") is not None for a in usable)
+        return "OH" if off else ("H" if h else "N")
+
     def level_counts(self) -> Dict[str, int]:
         out: Dict[str, int] = defaultdict(int)
         for i in range(len(self)):
-            usable = [a for a in self.annotations(i) if not (a.get("iscrowd", 0) or a.get("ignore_flag", 0))]
-            off = all(a.get("offset") is not None for a in usable)
-            h = all(a.get("building_height") is not None for a in usable)
-            out["OH" if off else ("H" if h else "N")] += 1
+            out[self.level(i)] += 1
         return dict(out)
 
 

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torchvision.models.detection.mask_rcnn import MaskRCNNHeads, MaskRCNNPredictor
+from torchvision.ops import roi_align
 
 from .backbone import group_norm
 
@@ -354,6 +355,102 @@ def offset_angle_loss(pred_sincos: Tensor, target_sincos: Tensor, w: Tensor, nor
 
 def off_nadir_loss(pred_tan: Tensor, target_tan: Tensor, w: Tensor) -> Tensor:
     return _weighted_mean((pred_tan - target_tan).abs(), w)
+
+
+# --------------------------------------------------------------------------------------------------
+# Dense offset field (stride-4 FPN level; not in the paper)
+# --------------------------------------------------------------------------------------------------
+
+FIELD_SCALE = 16.0  # field encoding: offset px / 16
+FIELD_STRIDE = 4  # the field lives on FPN level "0"
+
+
+class OffsetFieldHead(nn.Module):
+    """Dilated 3x3 convs (no norm) -> 1x1 conv to ``[B, 3, h, w]``: channels 0-1 the roof-to-footprint
+    offset (dx, dy) / :data:`FIELD_SCALE` px of the building whose roof covers the cell, channel 2 a roof
+    logit (any roof covers the cell). The dilations grow the receptive field (1, 2, 4, 8 at stride 4: about
+    120 px) so that a roof cell sees its facade and footprint."""
+
+    def __init__(self, cin: int, channels: int, dilations: Sequence[int] = (1, 2, 4, 8)) -> None:
+        super().__init__()
+        layers: List[nn.Module] = []
+        prev = cin
+        for d in dilations:
+            conv = nn.Conv2d(prev, channels, 3, padding=int(d), dilation=int(d))
+            nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
+            nn.init.zeros_(conv.bias)
+            layers += [conv, nn.ReLU(inplace=True)]
+            prev = channels
+        self.body = nn.Sequential(*layers)
+        self.out = nn.Conv2d(prev, 3, 1)
+        nn.init.normal_(self.out.weight, std=0.01)
+        nn.init.zeros_(self.out.bias)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.out(self.body(x))
+
+
+def field_targets(roof_masks: Tensor, offsets_px: Tensor, size_hw: Tuple[int, int]) -> Tuple[Tensor, Tensor]:
+    """Field target ``[2, h, w]`` (encoded) and roof cells ``[h, w]`` (0/1) of one image.
+
+    ``roof_masks`` ``[N, H, W]`` (image grid), ``offsets_px`` ``[N, 2]``; a cell belongs to a roof when more
+    than half of it is covered; where roofs overlap the later building wins."""
+    h, w = size_hw
+    tgt = offsets_px.new_zeros((2, h, w))
+    cells = offsets_px.new_zeros((h, w))
+    if roof_masks.shape[0] == 0:
+        return tgt, cells
+    cover = F.adaptive_avg_pool2d(roof_masks.float()[None], (h, w))[0] > 0.5  # [N, h, w]
+    idx = torch.arange(1, cover.shape[0] + 1, device=cover.device, dtype=torch.float32)[:, None, None]
+    owner = (cover.float() * idx).amax(0).long()  # 0: no roof, k: building k-1
+    on = owner > 0
+    enc = offsets_px / FIELD_SCALE
+    tgt[:, on] = enc[owner[on] - 1].t()
+    cells[on] = 1.0
+    return tgt, cells
+
+
+def offset_field_loss(pred: Tensor, targets: Tensor, cells: Tensor, w: Tensor) -> Tensor:
+    """Smooth-L1 of the field on roof cells (mean over each image's roof cells) + BCE of the roof logit over
+    all cells, per image; weighted mean over images ``w`` ``[B]`` (X^OH images only)."""
+    l1 = F.smooth_l1_loss(pred[:, :2], targets, reduction="none", beta=0.1).sum(1)  # [B, h, w]
+    field = (l1 * cells).sum((1, 2)) / cells.sum((1, 2)).clamp(min=1.0)
+    roof = F.binary_cross_entropy_with_logits(pred[:, 2], cells, reduction="none").mean((1, 2))
+    return _weighted_mean(field + roof, w)
+
+
+def field_image_offset(pred: Tensor) -> Tensor:
+    """The roof-weighted mean offset ``[B, 2]`` px of the field (direction = the image offset angle)."""
+    p = torch.sigmoid(pred[:, 2:3])
+    return (p * pred[:, :2]).sum((2, 3)) / p.sum((2, 3)).clamp(min=1e-6) * FIELD_SCALE
+
+
+def offset_to_sincos(offset_px: Tensor) -> Tensor:
+    """``(dx, dy)`` -> unit ``(sin, cos)`` of the offset angle ``atan2(dy, dx)`` (image axes)."""
+    sc = torch.stack([offset_px[..., 1], offset_px[..., 0]], -1)
+    return sc / sc.norm(dim=-1, keepdim=True).clamp(min=1e-6)
+
+
+def sincos_to_direction(sincos: Tensor) -> Tensor:
+    """Unit ``(sin, cos)`` of the offset angle -> the unit offset direction ``(dx, dy)`` (image axes)."""
+    return torch.stack([sincos[..., 1], sincos[..., 0]], -1)
+
+
+def project_offsets(offsets_px: Tensor, direction: Tensor) -> Tensor:
+    """Offsets ``[N, 2]`` px projected onto unit directions ``[N, 2]``, negative lengths clamped to 0.
+
+    Every roof in an image leans the same way (eq. 1): only the length is per building."""
+    length = (offsets_px * direction).sum(-1, keepdim=True).clamp(min=0.0)
+    return length * direction
+
+
+def field_roi_offsets(pred: Tensor, boxes: List[Tensor], roof_prob: Tensor) -> Tensor:
+    """Per-building offsets ``[N, 2]`` px: the field pooled over each box (``M x M``, the roof mask's grid),
+    weighted by the roof probabilities ``roof_prob`` ``[N, 1, M, M]``."""
+    m = int(roof_prob.shape[-1])
+    f = roi_align(pred[:, :2], boxes, (m, m), spatial_scale=1.0 / FIELD_STRIDE, sampling_ratio=2)
+    wsum = roof_prob.sum((2, 3)).clamp(min=1e-6)
+    return (f * roof_prob).sum((2, 3)) / wsum * FIELD_SCALE
 
 
 def box_losses(

@@ -16,7 +16,7 @@ known). For X^H / X^N images the detection targets are pseudo building boxes (:m
 
 from __future__ import annotations
 
-from typing import Dict, List, Optional, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -31,7 +31,7 @@ from torchvision.ops import MultiScaleRoIAlign
 from mlsbrn_geo.contract import Normalisation
 
 from .. import levels as lv
-from ..config import ModelConfig
+from ..config import DETECTION_TERMS, ModelConfig
 from . import heads as H
 from .backbone import build_backbone
 
@@ -93,9 +93,17 @@ class BuildingRoIHeads(RoIHeads):
 
     # ---------------------------------------------------------------------------------------------
     def building_heads(
-        self, features: Dict[str, Tensor], boxes: List[Tensor], image_shapes: List[Tuple[int, int]]
+        self,
+        features: Dict[str, Tensor],
+        boxes: List[Tensor],
+        image_shapes: List[Tuple[int, int]],
+        field: Optional[Tensor] = None,
+        direction: Optional[Tensor] = None,
     ) -> Dict[str, Optional[Tensor]]:
-        """Raw head outputs for RoIs ``boxes`` (concatenated over images)."""
+        """Raw head outputs for RoIs ``boxes`` (concatenated over images). With ``field`` (the dense offset
+        field, inference with ``model.offset_field_rois``) the offsets are the field's roof-weighted mean
+        over each box instead of the RoI offset head's; with ``direction`` (unit image offset direction
+        ``[B, 2]``, inference with ``model.offset_project``) they are projected onto it."""
         out: Dict[str, Optional[Tensor]] = {}
         m = self.cfg.mask_size
         roof = None
@@ -112,6 +120,14 @@ class BuildingRoIHeads(RoIHeads):
         else:
             out["offset_branches"] = None
             out["offset_enc"] = None
+        if field is not None and roof is not None and self.cfg.offset_field_rois:
+            px = H.field_roi_offsets(field, boxes, torch.sigmoid(roof))
+            out["offset_enc"] = H.encode_offsets(px, torch.cat(boxes, 0))
+        if direction is not None and out["offset_enc"] is not None:
+            ref = torch.cat(boxes, 0)
+            per_roi = torch.cat([direction[i : i + 1].expand(b.shape[0], 2) for i, b in enumerate(boxes)], 0)
+            px = H.project_offsets(H.decode_offsets(out["offset_enc"], ref), per_roi)
+            out["offset_enc"] = H.encode_offsets(px, ref)
         if self.rofe_head is not None:
             ref = torch.cat(boxes, 0)
             roof_in = roof if roof is not None else ref.new_zeros((ref.shape[0], 1, m, m))
@@ -210,13 +226,15 @@ class BuildingRoIHeads(RoIHeads):
         proposals: List[Tensor],
         image_shapes: List[Tuple[int, int]],
         gsd_m: float,
+        field: Optional[Tensor] = None,
+        direction: Optional[Tensor] = None,
     ) -> List[Dict[str, Tensor]]:
         box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
         class_logits, box_regression = self.box_predictor(box_features)
         boxes, scores, _labels = self.postprocess_detections(
             class_logits, box_regression, proposals, image_shapes
         )
-        out = self.building_heads(features, boxes, image_shapes)
+        out = self.building_heads(features, boxes, image_shapes, field, direction)
         m = self.cfg.mask_size
         all_boxes = torch.cat(boxes, 0)
         k = all_boxes.shape[0]
@@ -297,6 +315,11 @@ class MLSBRN(nn.Module):
         else:
             self.angle_head = None
             self.nadir_head = None
+        self.offset_field_head: Optional[nn.Module] = (
+            H.OffsetFieldHead(c, cfg.offset_field_channels, cfg.offset_field_dilations)
+            if cfg.offset_field
+            else None
+        )
 
     # ---------------------------------------------------------------------------------------------
     def _features(self, images: Tensor) -> Tuple[ImageList, Dict[str, Tensor]]:
@@ -356,15 +379,35 @@ class MLSBRN(nn.Module):
             out.append(d)
         return out
 
-    def forward(self, images: Tensor, targets: Optional[List[Dict[str, Tensor]]] = None):
+    def forward(
+        self,
+        images: Tensor,
+        targets: Optional[List[Dict[str, Tensor]]] = None,
+        loss_terms: Sequence[str] = (),
+    ):
+        """Training (``targets``): the loss dict, only ``loss_terms`` when given (the RPN and RoI heads are
+        skipped when none of their terms is asked for). Inference: one result dict per image."""
         image_list, features = self._features(images)
         tan_pred, sincos_pred = self._image_heads(features)
+        field = self.offset_field_head(features["0"]) if self.offset_field_head is not None else None
         if self.training:
             if targets is None:
                 raise ValueError("training needs targets")
-            return self._losses(image_list, features, targets, tan_pred, sincos_pred)
+            return self._losses(image_list, features, targets, tan_pred, sincos_pred, field, loss_terms)
+        if field is not None and self.cfg.offset_field_angle:
+            sincos_pred = H.offset_to_sincos(H.field_image_offset(field))
+        direction = None
+        if self.cfg.offset_project and sincos_pred is not None:
+            direction = H.sincos_to_direction(H.OffsetAngleHead.unit(sincos_pred))
         proposals, _ = self.rpn(image_list, features)
-        results = self.roi_heads.forward_infer(features, proposals, image_list.image_sizes, self.gsd_m)
+        results = self.roi_heads.forward_infer(
+            features,
+            proposals,
+            image_list.image_sizes,
+            self.gsd_m,
+            field if self.cfg.offset_field_rois else None,
+            direction,
+        )
         for i, r in enumerate(results):
             r["off_nadir_tan"] = tan_pred[i : i + 1] if tan_pred is not None else images.new_zeros((1,))
             r["offset_angle_sincos"] = (
@@ -372,10 +415,49 @@ class MLSBRN(nn.Module):
             )
         return results
 
-    def _losses(self, image_list, features, targets, tan_pred, sincos_pred) -> Dict[str, Tensor]:
-        size_hw = image_list.image_sizes[0]
+    def _losses(
+        self, image_list, features, targets, tan_pred, sincos_pred, field=None, loss_terms: Sequence[str] = ()
+    ) -> Dict[str, Tensor]:
         levels = torch.stack([t["level"].reshape(()) for t in targets]).long()
         gates = lv.gate_table(levels)
+        terms = set(loss_terms)
+        losses: Dict[str, Tensor] = {}
+        if field is not None and (not terms or "offset_field" in terms):
+            hw = (int(field.shape[-2]), int(field.shape[-1]))
+            pairs = [H.field_targets(t["roof_masks"], t["offsets"], hw) for t in targets]
+            ft = torch.stack([a for a, _ in pairs])
+            cells = torch.stack([b for _, b in pairs])
+            losses["offset_field"] = self.cfg.loss_weights.offset_field * H.offset_field_loss(
+                field, ft, cells, gates["offset_field"]
+            )
+        if terms and not terms.intersection(DETECTION_TERMS):
+            if tan_pred is not None and sincos_pred is not None:
+                losses.update(self._pbc_losses(targets, gates, tan_pred, sincos_pred))
+            return {k: v for k, v in losses.items() if k in terms}
+        pseudo_sincos = sincos_pred
+        if field is not None and self.cfg.offset_field_angle and sincos_pred is not None:
+            # X^H pseudo boxes lean along the image angle the model outputs: the field's
+            pseudo_sincos = H.offset_to_sincos(H.field_image_offset(field)).detach()
+        losses.update(self._detection_losses(image_list, features, targets, gates, tan_pred, pseudo_sincos))
+        if tan_pred is not None and sincos_pred is not None:
+            losses.update(self._pbc_losses(targets, gates, tan_pred, sincos_pred))
+        return {k: v for k, v in losses.items() if not terms or k in terms}
+
+    def _pbc_losses(self, targets, gates, tan_pred, sincos_pred) -> Dict[str, Tensor]:
+        w = self.cfg.loss_weights
+        tan_t = torch.stack([t["off_nadir_tan"].reshape(()) for t in targets])
+        sc_t = torch.stack([t["offset_angle_sincos"] for t in targets])
+        valid = torch.stack([t["view_valid"].reshape(()).float() for t in targets])
+        return {
+            "off_nadir": w.off_nadir * H.off_nadir_loss(tan_pred, tan_t, gates["off_nadir"] * valid),
+            "offset_angle": w.offset_angle
+            * H.offset_angle_loss(sincos_pred, sc_t, gates["offset_angle"] * valid, w.angle_norm),
+        }
+
+    def _detection_losses(
+        self, image_list, features, targets, gates, tan_pred, sincos_pred
+    ) -> Dict[str, Tensor]:
+        size_hw = image_list.image_sizes[0]
         det_targets = self.detection_targets(targets, tan_pred, sincos_pred, size_hw)
         for t, on in zip(det_targets, gates["rpn"]):
             t["rpn_on"] = on
@@ -396,14 +478,6 @@ class MLSBRN(nn.Module):
         }
         for k, v in roi.items():
             losses[k] = scale[k] * v
-        if tan_pred is not None and sincos_pred is not None:
-            tan_t = torch.stack([t["off_nadir_tan"].reshape(()) for t in targets])
-            sc_t = torch.stack([t["offset_angle_sincos"] for t in targets])
-            valid = torch.stack([t["view_valid"].reshape(()).float() for t in targets])
-            losses["off_nadir"] = w.off_nadir * H.off_nadir_loss(tan_pred, tan_t, gates["off_nadir"] * valid)
-            losses["offset_angle"] = w.offset_angle * H.offset_angle_loss(
-                sincos_pred, sc_t, gates["offset_angle"] * valid, w.angle_norm
-            )
         return losses
 
 

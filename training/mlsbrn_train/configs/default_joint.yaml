@@ -1,0 +1,61 @@
+# Stage 3 of the shipped default model (scripts/train_default.sh): the dense offset field.
+# Stage 2 (default_finetune.yaml) is frozen; only the new field head trains, on the X^OH images of the same
+# 50/25/25 split (the only level whose offsets supervise it), with the offset-field loss alone (the RPN
+# and RoI heads are skipped in this stage, so a step costs a backbone forward and the head).
+# Why: the RoI offset head reads one 7x7 pooled box and its per-building directions stayed 52 deg off;
+# the PBC angle head, even with its three faults fixed, learned one constant angle. The field gets a
+# sample from every roof cell, and the image offset angle is its roof-weighted mean
+# (model.offset_field_angle). model.offset_field_rois (per-building offsets from the field) is decided at
+# export from held-out numbers (see docs/model-card.md).
+name: mlsbrn-default
+seed: 4
+log_every: 20
+ckpt_every: 250
+init_from: runs/default_field/last.pt
+model:
+  backbone: resnet18
+  fpn_channels: 64
+  anchor_scale: 4
+  rpn_pre_nms_train: 600
+  rpn_post_nms_train: 300
+  rpn_pre_nms_test: 400
+  rpn_post_nms_test: 200
+  rpn_batch_per_image: 128
+  roi_batch_per_image: 128
+  box_fc: 256
+  mask_convs: 2
+  mask_channels: 64
+  offset_convs: 2
+  offset_channels: 64
+  offset_fc: 256
+  rofe_convs: 2
+  rofe_channels: 32
+  rofe_warp: true
+  height_convs: 2
+  height_channels: 64
+  height_fc: 256
+  pbc_channels: 48
+  pbc_norm: false
+  detections_per_img: 150
+  offset_field: true
+  offset_field_channels: 64
+  offset_field_dilations: [1, 2, 4, 8]
+  offset_field_angle: true
+  offset_field_rois: false
+  loss_weights:
+    offset_field: 2.0
+data:
+  kind: coco
+  annotations: runs/synth256/mix_50_25_25.json
+  images: runs/synth256
+  tile_size: 256
+  default_gsd_m: 0.5
+  augment:
+    scale_jitter: [0.85, 1.2]
+schedule:
+  steps: 3000
+  batch_size: 2
+  lr: 0.002
+  warmup_iters: 100
+  grad_clip: 20.0
+  milestones: [0.7, 0.9]
