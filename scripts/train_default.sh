@@ -1,9 +1,12 @@
 #!/usr/bin/env bash
-# The recipe of the shipped default model, in two stages on the same generated tiles:
+# The recipe of the shipped default model, in three stages on the same generated tiles:
 #   stage 1: default_30_30_40.yaml, a 30/30/40 mix of X^OH / X^H / X^N, from scratch  -> runs/default
 #   stage 2: default_finetune.yaml, a 50/25/25 mix, from stage 1 with new PBC heads  -> runs/default_ft
-# then export to ONNX and evaluate on held-out synthetic scenes.
-#   bash scripts/train_default.sh [--device cuda]      # resumable: run it again to continue either stage
+#   stage 3: default_field.yaml, stage 2 frozen, the dense offset field trained on its X^OH images
+#                                                                                     -> runs/default_field
+# then export to ONNX (image angle, per-building offsets from the field, projected onto that angle) and
+# evaluate on held-out synthetic scenes.
+#   bash scripts/train_default.sh [--device cuda]      # resumable: run it again to continue any stage
 set -euo pipefail
 cd "$(dirname "$0")/.."
 DEVICE=${1:-}
@@ -30,11 +33,14 @@ stage() {  # stage CONFIG OUT
 }
 stage "$CONFIGS/default_30_30_40.yaml" runs/default
 stage "$CONFIGS/default_finetune.yaml" runs/default_ft   # init_from: runs/default/last.pt
+stage "$CONFIGS/default_field.yaml" runs/default_field   # init_from: runs/default_ft/last.pt
 
 # trained on 256 px tiles, exported for 512 px inference tiles (fewer overlaps; see docs/model-card.md)
-$PY/mlsbrn-train export runs/default_ft/last.pt -o runs/default_ft/model.onnx --fp16-weights --overwrite \
-  --model-version "${VERSION:-0.2.0}" --tile-size 512 --max-building-px 160
-$PY/mlsbrn-train evaluate runs/default_ft/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
-  --n 16 --json runs/default_ft/eval.json --overwrite
-$PY/python benchmarks/accuracy.py --model runs/default_ft/model.onnx --json runs/default_ft/accuracy.json
-# ship it: cp runs/default_ft/model.onnx mlsbrn_geo/data/models/default.onnx
+R=runs/default_field
+$PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --fp16-weights --overwrite \
+  --model-version "${VERSION:-0.3.0}" --tile-size 512 --max-building-px 160 \
+  --inference offset_field_rois=true --inference offset_project=true
+$PY/mlsbrn-train evaluate $R/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
+  --n 16 --json $R/eval.json --overwrite
+$PY/python benchmarks/accuracy.py --model $R/model.onnx --json $R/accuracy.json
+# ship it: cp runs/default_field/model.onnx mlsbrn_geo/data/models/default.onnx

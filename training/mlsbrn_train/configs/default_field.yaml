@@ -5,8 +5,9 @@
 # Why: the RoI offset head reads one 7x7 pooled box and its per-building directions stayed 52 deg off;
 # the PBC angle head, even with its three faults fixed, learned one constant angle. The field gets a
 # sample from every roof cell, and the image offset angle is its roof-weighted mean
-# (model.offset_field_angle). model.offset_field_rois (per-building offsets from the field) is decided at
-# export from held-out numbers (see docs/model-card.md).
+# (model.offset_field_angle). The two other inference keys stay off here and are set at export
+# (scripts/train_default.sh: --inference offset_field_rois=true --inference offset_project=true), after
+# all four combinations were compared on held-out scenes (docs/model-card.md); they do not change training.
 name: mlsbrn-default
 seed: 3
 log_every: 20
