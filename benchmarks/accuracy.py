@@ -50,9 +50,9 @@ def main(argv=None) -> int:
     p.add_argument("--regularise", default="right_angles")
     p.add_argument(
         "--footprint-source",
-        default="rofe",
+        default=None,
         choices=FOOTPRINT_SOURCES,
-        help="see reconstruct",
+        help="see reconstruct (default: the model's)",
     )
     p.add_argument(
         "--angle-mode",
@@ -70,6 +70,7 @@ def main(argv=None) -> int:
     overall = FootprintEvaluator(min_area=500 * args.gsd**2)
     per_style = {s: FootprintEvaluator(min_area=500 * args.gsd**2) for s in styles}
     t0 = time.perf_counter()
+    used_source = args.footprint_source or "none run"
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.scenes):
             style = styles[i % len(styles)]
@@ -90,6 +91,7 @@ def main(argv=None) -> int:
                 angle_mode=args.angle_mode,
                 footprint_source=args.footprint_source,
             )
+            used_source = res.run["parameters"]["footprint_source"]
             truth = scene.buildings
             b = res.buildings.to_crs(scene.crs) if res.buildings.crs != scene.crs else res.buildings
             inv = ~scene.transform
@@ -122,7 +124,7 @@ def main(argv=None) -> int:
         "off_nadir_deg": [lo, hi],
         "first_seed": FIRST_SEED,
         "regularise": args.regularise,
-        "footprint_source": args.footprint_source,
+        "footprint_source": used_source if args.footprint_source else f"{used_source} (the model's)",
         "angle_mode": args.angle_mode,
         "seconds": round(time.perf_counter() - t0, 1),
         "overall": overall.summary(),

@@ -25,6 +25,7 @@ import rasterio
 
 from . import __version__, geometry
 from .buildings import BuildingOptions, assemble, finalise_tile, shift_roofs_by_height
+from .contract import ModelMetadata
 from .errors import InputError
 from .geometry import ANGLE_MODES, ViewGeometry
 from .model import OnnxModel, Predictor
@@ -159,6 +160,14 @@ def _angle_to_source_axes(sin_cos: Sequence[float], scale: Sequence[float]) -> f
     return float(geometry.offset_angle_deg(np.array([c * scale[0], s * scale[1]])))
 
 
+def _footprint_source(asked: Optional[str], meta: ModelMetadata) -> str:
+    """The caller's source, else the model's; ``rofe`` falls back to ``roof_offset`` without a ROFE head."""
+    source = asked or meta.footprint_source
+    if source == "rofe" and not meta.module_on("rofe"):
+        return "roof_offset"
+    return source
+
+
 def reconstruct(
     image: Union[PathLike, RasterSource],
     model: Union[None, PathLike, Predictor] = None,
@@ -167,7 +176,7 @@ def reconstruct(
     regularise: str = "right_angles",
     tolerance_m: float = 1.0,
     min_area_m2: float = 10.0,
-    footprint_source: str = "rofe",
+    footprint_source: Optional[str] = None,
     angle_mode: str = "auto",
     off_nadir_deg: Optional[float] = None,
     sensor_azimuth_deg: Optional[float] = None,
@@ -191,7 +200,8 @@ def reconstruct(
         tolerance_m: simplification tolerance, metres. min_area_m2: smallest footprint kept, m2.
         footprint_source: ``rofe`` (footprint mask), ``roof_offset`` (roof shifted back by the predicted
             offset) or ``roof_height`` (roof shifted back by the offset that the predicted height and the
-            image's view imply, eq. 1: uses the view of ``angle_mode``, best with metadata angles).
+            image's view imply, eq. 1: uses the view of ``angle_mode``, best with metadata angles);
+            ``None``: the one the model's metadata names (``footprint_source``, ``rofe`` if it names none).
         angle_mode: ``predicted`` (PBC), ``metadata`` (image metadata / overrides) or ``auto``
             (metadata when complete, else predicted).
         off_nadir_deg, sensor_azimuth_deg: view overrides (ground incidence; bearing ground->sensor).
@@ -206,7 +216,7 @@ def reconstruct(
         raise InputError(f"regularise={regularise!r}: choose one of {', '.join(METHODS)}")
     if angle_mode not in ANGLE_MODES:
         raise InputError(f"angle_mode={angle_mode!r}: choose one of {', '.join(ANGLE_MODES)}")
-    if footprint_source not in FOOTPRINT_SOURCES:
+    if footprint_source is not None and footprint_source not in FOOTPRINT_SOURCES:
         raise InputError(
             f"footprint_source={footprint_source!r}: choose one of {', '.join(FOOTPRINT_SOURCES)}"
         )
@@ -281,11 +291,7 @@ def _run(
             params["score_threshold"] if params["score_threshold"] is not None else meta.score_threshold
         ),
         mask_threshold=float(meta.mask_threshold),
-        footprint_source=(
-            params["footprint_source"]
-            if meta.module_on("rofe") or params["footprint_source"] == "roof_height"
-            else "roof_offset"
-        ),
+        footprint_source=_footprint_source(params["footprint_source"], meta),
     )
     if post.footprint_source == "roof_height" and not meta.module_on("height"):
         raise InputError(

@@ -80,6 +80,10 @@ class Normalisation:
     in_graph: bool = True
 
 
+#: Footprint sources a model may name as its best (``roof_height`` needs the image's view, not the model's).
+MODEL_FOOTPRINT_SOURCES = ("rofe", "roof_offset")
+
+
 @dataclass
 class ModelMetadata:
     """Everything the core needs to know to run a model, embedded in the ONNX file.
@@ -99,6 +103,8 @@ class ModelMetadata:
         outputs: output name -> shape/units (defaults to :data:`OUTPUT_SPECS`).
         training: free-form summary of the training data and schedule.
         architecture: free-form summary (backbone, FPN width, head sizes).
+        footprint_source: the footprint source the model scores best with (``rofe`` or ``roof_offset``,
+            measured by whoever exported it); the core uses it when the caller names none.
     """
 
     model_name: str
@@ -115,6 +121,7 @@ class ModelMetadata:
     outputs: Dict[str, Dict[str, str]] = field(default_factory=lambda: dict(OUTPUT_SPECS))
     training: Dict[str, Any] = field(default_factory=dict)
     architecture: Dict[str, Any] = field(default_factory=dict)
+    footprint_source: str = "rofe"
     schema_version: int = SCHEMA_VERSION
 
     # ---------------------------------------------------------------------------------------------
@@ -185,6 +192,10 @@ class ModelMetadata:
         unknown = [m for m in self.modules if m not in MODULE_NAMES]
         if unknown:
             problems.append(f"unknown modules {unknown}")
+        if self.footprint_source not in MODEL_FOOTPRINT_SOURCES:
+            problems.append(
+                f"footprint_source {self.footprint_source!r} (a model can name {', '.join(MODEL_FOOTPRINT_SOURCES)})"
+            )
         if problems:
             raise ModelContractError(f"{source}: invalid mlsbrn metadata: " + "; ".join(problems))
 

@@ -4,8 +4,9 @@
 #   stage 2: default_finetune.yaml, a 50/25/25 mix, from stage 1 with new PBC heads  -> runs/default_ft
 #   stage 3: default_field.yaml, stage 2 frozen, the dense offset field trained on its X^OH images
 #                                                                                     -> runs/default_field
-# then export to ONNX (image angle, per-building offsets from the field, projected onto that angle) and
-# evaluate on held-out synthetic scenes.
+# then export to ONNX (image angle, per-building offsets from the field, projected onto that angle; the
+# core draws footprints from the roof moved back by the offset unless told otherwise) and evaluate on
+# held-out synthetic scenes.
 #   bash scripts/train_default.sh [--device cuda]      # resumable: run it again to continue any stage
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -39,7 +40,7 @@ stage "$CONFIGS/default_field.yaml" runs/default_field   # init_from: runs/defau
 R=runs/default_field
 $PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --fp16-weights --overwrite \
   --model-version "${VERSION:-0.3.0}" --tile-size 512 --max-building-px 160 \
-  --inference offset_field_rois=true --inference offset_project=true
+  --inference offset_field_rois=true --inference offset_project=true --footprint-source roof_offset
 $PY/mlsbrn-train evaluate $R/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
   --n 16 --json $R/eval.json --overwrite
 $PY/python benchmarks/accuracy.py --model $R/model.onnx --json $R/accuracy.json

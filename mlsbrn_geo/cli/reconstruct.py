@@ -48,9 +48,10 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--footprint-source",
         choices=FOOTPRINT_SOURCES,
-        default="rofe",
-        help="footprint from the ROFE mask, the roof shifted back by the predicted offset (roof_offset), or "
-        "by the offset implied by the predicted height and the image's view angles (roof_height)",
+        default=None,
+        help="footprint from the ROFE mask (rofe), the roof shifted back by the predicted offset (roof_offset), "
+        "or by the offset implied by the predicted height and the image's view angles (roof_height); "
+        "default: the one the model names (mlsbrn info: footprint_source)",
     )
     p.add_argument(
         "--angle-mode",

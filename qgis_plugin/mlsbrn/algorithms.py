@@ -41,7 +41,8 @@ REGULARISE_OPTIONS: List[Tuple[str, str]] = [
     ("Any angle", "any_angle"),
     ("None (mask outline, simplified)", "none"),
 ]
-FOOTPRINT_SOURCE_OPTIONS: List[Tuple[str, str]] = [
+FOOTPRINT_SOURCE_OPTIONS: List[Tuple[str, Optional[str]]] = [
+    ("The model's choice", None),
     ("Footprint head (ROFE)", "rofe"),
     ("Roof shifted back by its offset", "roof_offset"),
     ("Roof shifted back by the offset its height implies (needs view angles)", "roof_height"),

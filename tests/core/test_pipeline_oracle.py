@@ -184,3 +184,31 @@ def test_pixel_coords_consent(tmp_path):
     assert ious.min() > 0.95
     assert np.allclose(np.sort(res.buildings["height_m"]), np.sort(truth.heights), atol=0.1)
     assert math.isfinite(res.view.off_nadir_deg)
+
+
+def test_footprint_source_defaults_to_the_models_choice(tmp_path):
+    from mlsbrn_geo.contract import ModelContractError, ModelMetadata
+
+    truth = write_scene(tmp_path / "a.tif", gsd_m=0.5, seed=3)
+    oracle = Oracle(truth)
+    assert reconstruct(truth.path, oracle).run["parameters"]["footprint_source"] == "rofe"  # metadata default
+    oracle.metadata.footprint_source = "roof_offset"
+    res = reconstruct(truth.path, oracle)
+    assert res.run["parameters"]["footprint_source"] == "roof_offset"
+    _check(res, truth)
+    explicit = reconstruct(truth.path, oracle, footprint_source="rofe")
+    assert explicit.run["parameters"]["footprint_source"] == "rofe"  # the caller's choice wins
+    no_rofe = Oracle(
+        truth, modules={"roof_mask": True, "offset": True, "rofe": False, "height": True, "pbc": True}
+    )
+    assert reconstruct(truth.path, no_rofe).run["parameters"]["footprint_source"] == "roof_offset"
+    with pytest.raises(ModelContractError, match="footprint_source 'roof_height'"):
+        ModelMetadata.from_dict(
+            {
+                "model_name": "m",
+                "model_version": "1",
+                "tile_size": 256,
+                "gsd_m": 0.5,
+                "footprint_source": "roof_height",
+            }
+        )

@@ -112,7 +112,7 @@ def test_parameters_reach_the_core(plugin, scene, tmp_path):
         {
             "INPUT": str(scene.image), "MODEL": str(scene.model), "OUTPUT": str(out),
             "SCORE_THRESHOLD": 0.9,  # the oracle scores run 0.95 .. 0.85: only some pass
-            "REGULARISE": 3, "FOOTPRINT_SOURCE": 1, "ANGLE_MODE": 1,
+            "REGULARISE": 3, "FOOTPRINT_SOURCE": 2, "ANGLE_MODE": 1,
         },
     )  # fmt: skip
     assert 0 < results["N_BUILDINGS"] < scene.n_buildings
@@ -133,7 +133,7 @@ def test_parameters_reach_the_core(plugin, scene, tmp_path):
         {
             "INPUT": str(scene.image), "MODEL": str(scene.model), "OUTPUT": str(out2),
             "ANGLE_MODE": 2, "OFF_NADIR": 25.0, "SENSOR_AZIMUTH": 135.0, "TOLERANCE": 2.5, "MIN_AREA": 4.0,
-            "FOOTPRINT_SOURCE": 2,
+            "FOOTPRINT_SOURCE": 3,
         },
     )  # fmt: skip
     record = read_run_record(out2)

@@ -220,9 +220,8 @@ def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_p
     projected = load_model(tmp_path / "last.pt", inference={"offset_project": True})
     assert projected.cfg.offset_project and projected.cfg_full.model.offset_project
     out = tmp_path / "m.onnx"
-    assert (
-        main(["export", str(tmp_path / "last.pt"), "-o", str(out), "--inference", "offset_project=true"]) == 0
-    )
+    args = ["export", str(tmp_path / "last.pt"), "-o", str(out), "--inference", "offset_project=true"]
+    assert main(args + ["--footprint-source", "roof_offset"]) == 0
     import onnx
 
     meta = ModelMetadata.from_props({p.key: p.value for p in onnx.load(str(out)).metadata_props})
@@ -232,6 +231,7 @@ def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_p
         "offset_project": True,
     }
     assert meta.architecture["heads"]["offset_field"] is True
+    assert meta.footprint_source == "roof_offset"
     no_field = TrainConfig(model=ModelConfig(**TINY))
     with pytest.raises(InputError, match="needs a model with the offset field"):
         apply_inference_options(no_field.model, {"offset_field_rois": True})

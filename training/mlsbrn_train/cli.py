@@ -81,6 +81,7 @@ def _cmd_export(args) -> int:
         tile_size=args.tile_size,
         max_building_px=args.max_building_px,
         inference=parse_inference_options(args.inference),
+        footprint_source=args.footprint_source,
     )
     print(
         f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
@@ -180,6 +181,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="largest building box incl. its roof offset, px; sets the core's tile overlap (default: tile/2)",
     )
     _add_inference_option(x)
+    x.add_argument(
+        "--footprint-source",
+        choices=("rofe", "roof_offset"),
+        default="rofe",
+        help="the footprint source the core uses with this model when the user names none (measure both "
+        "with benchmarks/accuracy.py --footprint-source)",
+    )
     x.set_defaults(func=_cmd_export)
 
     s = sub.add_parser("split", help="make BN_30/70 or 30/30/40 supervision-level splits of a COCO file")

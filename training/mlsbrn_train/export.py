@@ -50,9 +50,11 @@ def metadata_for(
     step: int = 0,
     tile_size: Optional[int] = None,
     max_building_px: Optional[int] = None,
+    footprint_source: str = "rofe",
 ) -> ModelMetadata:
     """The contract metadata of ``model``; ``tile_size`` (input side, px) defaults to the training tile,
-    ``max_building_px`` (largest building box + offset the core must keep whole, px) to half of it."""
+    ``max_building_px`` (largest building box + offset the core must keep whole, px) to half of it;
+    ``footprint_source`` is the source the core uses when the user names none."""
     m = cfg.model
     d = cfg.data
     tile = int(tile_size or d.tile_size)
@@ -65,6 +67,7 @@ def metadata_for(
         mask_threshold=0.5,
         mask_size=m.mask_size,
         max_building_px=int(max_building_px or tile // 2),
+        footprint_source=footprint_source,
         modules=m.modules(),
         normalisation=Normalisation(
             mean=model.pixel_mean.flatten().tolist(), std=model.pixel_std.flatten().tolist(), in_graph=True
@@ -149,13 +152,15 @@ def export_model(
     fp16_weights: bool = False,
     tile_size: Optional[int] = None,
     max_building_px: Optional[int] = None,
+    footprint_source: str = "rofe",
 ):
     """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`.
 
     ``fp16_weights`` stores the weights as float16 (see :func:`store_weights_fp16`), halving the file.
     ``tile_size`` is the exported input side in pixels (default: the training tile). The network is fully
     convolutional, so a larger inference tile than the training tile is fine and means fewer overlapping
-    tiles per scene; ``max_building_px`` sets the tile overlap the core uses (default: half the tile).
+    tiles per scene; ``max_building_px`` sets the tile overlap the core uses (default: half the tile);
+    ``footprint_source`` (``rofe`` or ``roof_offset``) is the source the core uses when the user names none.
     """
     import onnx
 
@@ -185,7 +190,7 @@ def export_model(
                 dynamic_axes={n: {0: "K"} for n in OUTPUT_NAMES[:6]},
             )
     proto = onnx.load_from_string(buf.getvalue())
-    meta = metadata_for(model, cfg, model_version, step, tile, max_building_px)
+    meta = metadata_for(model, cfg, model_version, step, tile, max_building_px, footprint_source)
     if fp16_weights:
         store_weights_fp16(proto)
         meta.architecture["weights_dtype"] = "float16 (computed in float32)"
@@ -211,6 +216,7 @@ def export_onnx(
     tile_size: Optional[int] = None,
     max_building_px: Optional[int] = None,
     inference: Optional[Dict[str, bool]] = None,
+    footprint_source: str = "rofe",
 ) -> ModelMetadata:
     """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`;
     ``inference`` overrides inference-only model keys, see :data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
@@ -227,6 +233,7 @@ def export_onnx(
         fp16_weights=fp16_weights,
         tile_size=tile_size,
         max_building_px=max_building_px,
+        footprint_source=footprint_source,
     )
 
 
