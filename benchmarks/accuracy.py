@@ -70,7 +70,7 @@ def main(argv=None) -> int:
     overall = FootprintEvaluator(min_area=500 * args.gsd**2)
     per_style = {s: FootprintEvaluator(min_area=500 * args.gsd**2) for s in styles}
     t0 = time.perf_counter()
-    used_source = args.footprint_source or "none run"
+    used_source = args.footprint_source  # the run record's, once a scene has run
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.scenes):
             style = styles[i % len(styles)]

@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import List, Optional
 
 from mlsbrn_geo.cli import run_command
+from mlsbrn_geo.contract import MODEL_FOOTPRINT_SOURCES
 from mlsbrn_geo.errors import InputError
 
 from .config import parse_inference_options
@@ -183,7 +184,7 @@ def build_parser() -> argparse.ArgumentParser:
     _add_inference_option(x)
     x.add_argument(
         "--footprint-source",
-        choices=("rofe", "roof_offset"),
+        choices=MODEL_FOOTPRINT_SOURCES,
         default="rofe",
         help="the footprint source the core uses with this model when the user names none (measure both "
         "with benchmarks/accuracy.py --footprint-source)",

@@ -292,8 +292,22 @@ def apply_inference_options(model_cfg: ModelConfig, options: Mapping[str, bool])
         if key not in INFERENCE_KEYS:
             raise InputError(f"{key} is not an inference-only model key ({', '.join(INFERENCE_KEYS)})")
         setattr(model_cfg, key, bool(value))
-    if model_cfg.offset_field_rois and not (model_cfg.offset_field and model_cfg.roof_mask):
-        raise InputError("offset_field_rois needs a model with the offset field (model.offset_field)")
+    problems = _field_problems(model_cfg)
+    if problems:
+        raise InputError("invalid inference options: " + "; ".join(problems))
+
+
+def _field_problems(m: ModelConfig) -> List[str]:
+    """What is wrong with the offset-field keys of ``m`` (empty: nothing)."""
+    problems = []
+    if m.offset_field and (not m.offset_field_dilations or min(m.offset_field_dilations) < 1):
+        problems.append("model.offset_field_dilations must be a list of dilations >= 1, e.g. [1, 2, 4, 8]")
+    if m.offset_field_rois and not (m.offset_field and m.roof_mask):
+        problems.append(
+            "model.offset_field_rois needs a model with the offset field (model.offset_field: true) and the "
+            "roof mask head (model.roof_mask: true)"
+        )
+    return problems
 
 
 #: Loss terms the model can compute (names of ``losses.csv`` columns); :attr:`TrainConfig.loss_terms`.
@@ -322,10 +336,7 @@ def validate(cfg: TrainConfig) -> None:
         problems.append(f"data.levels {list(d.levels)}: use OH, H and/or N")
     if d.levels and d.kind != "coco":
         problems.append("data.levels needs data.kind: coco (generated tiles carry every level)")
-    if m.offset_field and (not m.offset_field_dilations or min(m.offset_field_dilations) < 1):
-        problems.append("model.offset_field_dilations must be a list of dilations >= 1, e.g. [1, 2, 4, 8]")
-    if m.offset_field_rois and not (m.offset_field and m.roof_mask):
-        problems.append("model.offset_field_rois needs model.offset_field and model.roof_mask")
+    problems += _field_problems(m)
     known_terms = set(LOSS_TERMS)
     bad = sorted(set(cfg.loss_terms) - known_terms)
     if bad:

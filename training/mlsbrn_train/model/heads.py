@@ -51,6 +51,17 @@ def _weighted_mean(per_sample: Tensor, w: Tensor) -> Tensor:
     return (per_sample * w).sum() / w.sum().clamp(min=1.0)
 
 
+def he_init(module: nn.Module) -> nn.Module:
+    """He (fan-out) init of every conv in ``module``, zero biases: keeps the signal through a stack of
+    ReLU convs without normalisation. Returns ``module``."""
+    for m in module.modules():
+        if isinstance(m, nn.Conv2d):
+            nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+            if m.bias is not None:
+                nn.init.zeros_(m.bias)
+    return module
+
+
 def conv_stack(
     cin: int, cout: int, n: int, norm: bool, strides: Optional[Sequence[int]] = None
 ) -> nn.Sequential:
@@ -286,11 +297,8 @@ class _ImageHead(nn.Module):
         super().__init__()
         strides = [2 if i < n_strided else 1 for i in range(convs)]
         self.body = conv_stack(cin, channels, convs, norm, strides)
-        if not norm:  # He init keeps the signal through a deep stack without normalisation
-            for m in self.body.modules():
-                if isinstance(m, nn.Conv2d):
-                    nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
-                    nn.init.zeros_(m.bias)
+        if not norm:
+            he_init(self.body)
         layers: List[nn.Module] = []
         prev = channels if convs > 0 else cin
         for f in fcs[:-1]:
@@ -376,12 +384,9 @@ class OffsetFieldHead(nn.Module):
         layers: List[nn.Module] = []
         prev = cin
         for d in dilations:
-            conv = nn.Conv2d(prev, channels, 3, padding=int(d), dilation=int(d))
-            nn.init.kaiming_normal_(conv.weight, mode="fan_out", nonlinearity="relu")
-            nn.init.zeros_(conv.bias)
-            layers += [conv, nn.ReLU(inplace=True)]
+            layers += [nn.Conv2d(prev, channels, 3, padding=int(d), dilation=int(d)), nn.ReLU(inplace=True)]
             prev = channels
-        self.body = nn.Sequential(*layers)
+        self.body = he_init(nn.Sequential(*layers))
         self.out = nn.Conv2d(prev, 3, 1)
         nn.init.normal_(self.out.weight, std=0.01)
         nn.init.zeros_(self.out.bias)

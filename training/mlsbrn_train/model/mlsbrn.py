@@ -106,6 +106,7 @@ class BuildingRoIHeads(RoIHeads):
         ``[B, 2]``, inference with ``model.offset_project``) they are projected onto it."""
         out: Dict[str, Optional[Tensor]] = {}
         m = self.cfg.mask_size
+        ref = torch.cat(boxes, 0)
         roof = None
         if self.roof_head is not None:
             roof = self.roof_head(self.fine_pool(features, boxes, image_shapes))
@@ -122,14 +123,12 @@ class BuildingRoIHeads(RoIHeads):
             out["offset_enc"] = None
         if field is not None and roof is not None and self.cfg.offset_field_rois:
             px = H.field_roi_offsets(field, boxes, torch.sigmoid(roof))
-            out["offset_enc"] = H.encode_offsets(px, torch.cat(boxes, 0))
+            out["offset_enc"] = H.encode_offsets(px, ref)
         if direction is not None and out["offset_enc"] is not None:
-            ref = torch.cat(boxes, 0)
             per_roi = torch.cat([direction[i : i + 1].expand(b.shape[0], 2) for i, b in enumerate(boxes)], 0)
             px = H.project_offsets(H.decode_offsets(out["offset_enc"], ref), per_roi)
             out["offset_enc"] = H.encode_offsets(px, ref)
         if self.rofe_head is not None:
-            ref = torch.cat(boxes, 0)
             roof_in = roof if roof is not None else ref.new_zeros((ref.shape[0], 1, m, m))
             off_in = out["offset_enc"] if out["offset_enc"] is not None else ref.new_zeros((ref.shape[0], 2))
             out["footprint_logits"] = self.rofe_head(off_in, roof_in)
@@ -430,16 +429,19 @@ class MLSBRN(nn.Module):
             losses["offset_field"] = self.cfg.loss_weights.offset_field * H.offset_field_loss(
                 field, ft, cells, gates["offset_field"]
             )
-        if terms and not terms.intersection(DETECTION_TERMS):
-            if tan_pred is not None and sincos_pred is not None:
-                losses.update(self._pbc_losses(targets, gates, tan_pred, sincos_pred))
-            return {k: v for k, v in losses.items() if k in terms}
-        pseudo_sincos = sincos_pred
-        if field is not None and self.cfg.offset_field_angle and sincos_pred is not None:
-            # X^H pseudo boxes lean along the image angle the model outputs: the field's
-            pseudo_sincos = H.offset_to_sincos(H.field_image_offset(field)).detach()
-        losses.update(self._detection_losses(image_list, features, targets, gates, tan_pred, pseudo_sincos))
-        if tan_pred is not None and sincos_pred is not None:
+        if not terms or terms.intersection(DETECTION_TERMS):
+            pseudo_sincos = sincos_pred
+            if field is not None and self.cfg.offset_field_angle and sincos_pred is not None:
+                # X^H pseudo boxes lean along the image angle the model outputs: the field's
+                pseudo_sincos = H.offset_to_sincos(H.field_image_offset(field)).detach()
+            losses.update(
+                self._detection_losses(image_list, features, targets, gates, tan_pred, pseudo_sincos)
+            )
+        if (
+            tan_pred is not None
+            and sincos_pred is not None
+            and (not terms or terms & {"off_nadir", "offset_angle"})
+        ):
             losses.update(self._pbc_losses(targets, gates, tan_pred, sincos_pred))
         return {k: v for k, v in losses.items() if not terms or k in terms}
 
