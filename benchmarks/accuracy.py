@@ -28,7 +28,7 @@ from mlsbrn_geo.geometry import ANGLE_MODES, ViewGeometry
 from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
 
-FIRST_SEED = 900_000
+FIRST_SEED = 900_000  # the held-out test split; a validation split for choosing settings: --first-seed 800000
 
 
 def _predicted_view(res) -> ViewGeometry:
@@ -60,13 +60,22 @@ def main(argv=None) -> int:
         choices=ANGLE_MODES,
         help="image angles: the model's (default; what the angle metrics measure) or the scene's metadata",
     )
+    p.add_argument(
+        "--first-seed",
+        type=int,
+        default=FIRST_SEED,
+        help=f"seed of the first scene (default {FIRST_SEED}, the test split; choose settings on another one)",
+    )
+    p.add_argument(
+        "--score-threshold", type=float, default=None, help="see reconstruct (default: the model's)"
+    )
     p.add_argument("--json", default=None, help="also write the result here")
     args = p.parse_args(argv)
 
     styles = [s for s in args.styles.split(",") if s]
     off = number_or_range(args.off_nadir, "--off-nadir")
     lo, hi = off if isinstance(off, tuple) else (off, off)
-    rng = np.random.default_rng(FIRST_SEED)
+    rng = np.random.default_rng(args.first_seed)
     overall = FootprintEvaluator(min_area=500 * args.gsd**2)
     per_style = {s: FootprintEvaluator(min_area=500 * args.gsd**2) for s in styles}
     t0 = time.perf_counter()
@@ -76,7 +85,7 @@ def main(argv=None) -> int:
             style = styles[i % len(styles)]
             spec = SceneSpec(
                 size=args.size,
-                seed=FIRST_SEED + i,
+                seed=args.first_seed + i,
                 style=style,
                 gsd_m=args.gsd,
                 off_nadir_deg=float(rng.uniform(lo, hi)),
@@ -90,6 +99,7 @@ def main(argv=None) -> int:
                 regularise=args.regularise,
                 angle_mode=args.angle_mode,
                 footprint_source=args.footprint_source,
+                score_threshold=args.score_threshold,
             )
             used_source = res.run["parameters"]["footprint_source"]
             truth = scene.buildings
@@ -111,8 +121,10 @@ def main(argv=None) -> int:
             overall.add_image(**kw)
             per_style[style].add_image(**kw)
             s = per_style[style].summary()
+            pv = kw["pred_view"]
             print(
                 f"scene {i} {style} off-nadir {spec.off_nadir_deg:.1f}: {len(b)} predicted, {len(truth)} true; "
+                f"offset angle {pv.offset_angle_deg:.0f} deg predicted vs {scene.view.offset_angle_deg:.0f} true; "
                 f"running strict F1 of the style {s['strict']['f1']:.3f}",
                 file=sys.stderr,
             )
@@ -122,7 +134,8 @@ def main(argv=None) -> int:
         "size": args.size,
         "gsd_m": args.gsd,
         "off_nadir_deg": [lo, hi],
-        "first_seed": FIRST_SEED,
+        "first_seed": args.first_seed,
+        "score_threshold": args.score_threshold,
         "regularise": args.regularise,
         "footprint_source": used_source if args.footprint_source else f"{used_source} (the model's)",
         "angle_mode": args.angle_mode,

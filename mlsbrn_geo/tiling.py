@@ -166,7 +166,7 @@ class TileBuildings:
         offsets_model: ``[N, 2]`` roof - footprint in model pixels (model GSD, used for heights).
         offsets_src: ``[N, 2]`` the same in source pixels.
         off_nadir_tan, offset_angle_sincos: the tile's PBC prediction (tile axes); ``n_detections``
-            is the tile's detection count (its weight for the image-level angles).
+            is the tile's detection count (see :func:`image_angles` for the tiles' weights).
         reg_status, anchors_px: (work space) regularisation status and ``[N, 2]`` footprint centroids
             in source pixels (the traced outline's, for stable ids).
     """
@@ -406,17 +406,25 @@ def merge_tiles(
 
 
 def image_angles(results: Sequence[TileBuildings]) -> Tuple[float, Tuple[float, float]]:
-    """Image-level PBC prediction: tile predictions averaged, weighted by detections per tile."""
+    """Image-level PBC prediction: the tiles' predictions averaged, each weighted by the summed offset
+    length (model px) of its buildings, or by its detection count where a tile's offsets are all zero.
+
+    A tile whose roofs lean a few pixels says little about the direction they lean in; one with tall
+    buildings says much, so offset length, not building count, is the weight.
+    """
     tans, sc, w = [], [], []
     for r in results:
         if r.skipped or not np.isfinite(r.off_nadir_tan):
             continue
         tans.append(r.off_nadir_tan)
         sc.append(r.offset_angle_sincos)
-        w.append(max(r.n_detections, 0))
+        off = np.asarray(r.offsets_model, dtype=np.float64).reshape(-1, 2)
+        length = float(np.hypot(off[:, 0], off[:, 1]).sum()) if len(off) else 0.0
+        w.append((length, max(r.n_detections, 0)))
     if not tans:
         return float("nan"), (float("nan"), float("nan"))
-    wa = np.asarray(w, dtype=np.float64)
+    lengths, counts = (np.asarray(c, dtype=np.float64) for c in zip(*w))
+    wa = lengths if lengths.sum() > 0 else counts
     if wa.sum() <= 0:
         wa = np.ones_like(wa)
     t = float(np.average(tans, weights=wa))

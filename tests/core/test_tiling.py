@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -12,7 +13,15 @@ from shapely.geometry import box
 
 from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.raster import RasterSource
-from mlsbrn_geo.tiling import PostParams, TileBuildings, TileJob, merge_tiles, plan_tiles, run_tile
+from mlsbrn_geo.tiling import (
+    PostParams,
+    TileBuildings,
+    TileJob,
+    image_angles,
+    merge_tiles,
+    plan_tiles,
+    run_tile,
+)
 
 
 @pytest.mark.parametrize(
@@ -168,3 +177,32 @@ def test_finalise_tile_maps_regularises_and_filters(tmp_path):
     src_space = _tile(4, [box(0, 0, 10, 10)], [0.9], [5.0])
     with pytest.raises(ValueError, match="different spaces"):
         merge_tiles([r, src_space])
+
+
+def _tile_angles(index, angle_deg, offsets, tan=0.3, skipped=False):
+    rad = math.radians(angle_deg)
+    off = np.asarray(offsets, dtype=np.float64).reshape(-1, 2)
+    return TileBuildings(
+        index=index,
+        offsets_model=off,
+        off_nadir_tan=tan,
+        offset_angle_sincos=(math.sin(rad), math.cos(rad)),
+        n_detections=len(off),
+        skipped=skipped,
+    )
+
+
+def test_image_angles_weight_tiles_by_their_offset_length():
+    # many low buildings that lean 1 px one way, three tall ones leaning 30 px at 90 deg to them
+    low = _tile_angles(0, 0.0, [[1.0, 0.0]] * 20, tan=0.1)
+    tall = _tile_angles(1, 90.0, [[0.0, 30.0]] * 3, tan=0.5)
+    t, (s, c) = image_angles([low, tall])
+    assert math.degrees(math.atan2(s, c)) == pytest.approx(math.degrees(math.atan2(90, 20)), abs=0.01)
+    assert t == pytest.approx((0.1 * 20 + 0.5 * 90) / 110)
+    # offsets all zero: the detection counts weigh; skipped tiles and tiles without a prediction are out
+    z1, z2 = _tile_angles(0, 0.0, [[0, 0]] * 3), _tile_angles(1, 90.0, [[0, 0]])
+    gone = _tile_angles(2, 180.0, [[50.0, 0.0]], skipped=True)
+    nan = _tile_angles(3, 180.0, [[50.0, 0.0]], tan=float("nan"))
+    _, (s, c) = image_angles([z1, z2, gone, nan])
+    assert (s, c) == pytest.approx((0.25, 0.75))
+    assert all(math.isnan(v) for v in (image_angles([gone])[0], *image_angles([])[1]))

@@ -18,7 +18,7 @@ from mlsbrn_train.config import (
 from mlsbrn_train.data.targets import collate, to_targets
 from mlsbrn_train.model import build_model
 from mlsbrn_train.model import heads as H
-from mlsbrn_train.train import freeze_except, load_model, make_source, train
+from mlsbrn_train.train import freeze_except, init_from_checkpoint, load_model, make_source, train
 from train_fixtures import toy_sample, with_level, write_bonai
 
 from mlsbrn_geo.contract import ModelMetadata
@@ -235,3 +235,65 @@ def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_p
     no_field = TrainConfig(model=ModelConfig(**TINY))
     with pytest.raises(InputError, match="needs a model with the offset field"):
         apply_inference_options(no_field.model, {"offset_field_rois": True})
+
+
+def test_fuse_levels_upsamples_and_concatenates_onto_level_0():
+    feats = {"0": torch.rand(2, 4, 16, 16), "1": torch.rand(2, 4, 8, 8), "2": torch.rand(2, 4, 4, 4)}
+    assert H.fuse_levels(feats, ("0",)) is feats["0"]
+    fused = H.fuse_levels(feats, ("0", "2"))
+    assert fused.shape == (2, 8, 16, 16)
+    assert torch.equal(fused[:, :4], feats["0"])
+    # a constant coarse map stays that constant once upsampled
+    feats["2"] = torch.full((2, 4, 4, 4), 3.0)
+    assert torch.allclose(H.fuse_levels(feats, ("0", "2"))[:, 4:], torch.full((2, 4, 16, 16), 3.0))
+
+
+def test_field_levels_feed_the_head_and_are_checked():
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**FIELD, offset_field_levels=("0", "2"))).eval()
+    image = torch.rand(1, 3, 128, 128) * 255
+    with torch.no_grad():
+        il, feats = model._features(image)
+        field = model._field(il, feats)
+        assert field.shape == (1, 3, 32, 32)
+        feats2 = dict(feats, **{"2": feats["2"] + 1.0})  # a coarse level alone changes the field
+        assert not torch.allclose(model._field(il, feats2), field)
+    with pytest.raises(InputError, match="offset_field_levels"):
+        config_from_dict({"model": {"offset_field": True, "offset_field_levels": ["0", "pool"]}})
+
+
+def test_own_field_encoder_skips_the_trunk_in_a_field_stage_and_starts_as_its_copy(tmp_path, monkeypatch):
+    cfg = TrainConfig(
+        model=ModelConfig(**FIELD, offset_field_encoder=True),
+        data=DataConfig(tile_size=96),
+        schedule=ScheduleConfig(steps=2, batch_size=2, warmup_iters=1, optimizer="adamw", lr=1e-2),
+        train_only=("offset_field_head.", "offset_field_encoder."),
+        loss_terms=("offset_field",),
+    )
+    torch.manual_seed(0)
+    base = build_model(ModelConfig(**FIELD))
+    torch.save({"format": "mlsbrn_train/1", "model": base.state_dict(), "config": {}}, tmp_path / "base.pt")
+    model = build_model(cfg.model)
+    rep = init_from_checkpoint(model, tmp_path / "base.pt", alias=("offset_field_encoder.=backbone.",))
+    enc = model.offset_field_encoder.state_dict()
+    assert rep["aliased"] and all(n.startswith("offset_field_encoder.") for n in rep["aliased"])
+    assert all(torch.equal(v, base.backbone.state_dict()[k]) for k, v in enc.items())
+    assert not any(n.startswith("offset_field_encoder.") for n in rep["missing"])
+    # field-only training: the shared trunk does not run; inference: the field comes from the encoder
+    model.train()
+
+    def boom(*a, **k):
+        raise AssertionError("the shared backbone ran in a field-only stage")
+
+    monkeypatch.setattr(model.backbone, "forward", boom)
+    losses = model(*_batch(["OH"]), loss_terms=("offset_field",))
+    assert set(losses) == {"offset_field"} and torch.isfinite(losses["offset_field"])
+    monkeypatch.undo()
+    model.eval()
+    image = torch.rand(1, 3, 128, 128) * 255
+    with torch.no_grad():
+        il, feats = model._features(image)
+        want = model.offset_field_head(model.offset_field_encoder(il.tensors)["0"])
+        assert torch.allclose(model._field(il, feats), want)
+    with pytest.raises(InputError, match="init_alias"):
+        config_from_dict({"init_alias": ["offset_field_encoder."]})

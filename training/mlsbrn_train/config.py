@@ -94,6 +94,12 @@ class ModelConfig:
     offset_field_dilations: Tuple[int, ...] = (1, 2, 4, 8)
     offset_field_angle: bool = True
     offset_field_rois: bool = False
+    # The field head's input: these FPN levels, upsampled to level "0" and concatenated (coarser levels see
+    # further: a roof cell of a tall building needs its facade and footprint); ``offset_field_encoder``:
+    # the field reads its own backbone + FPN (same kind as ``backbone``) instead of the shared one, so that
+    # a field stage can train features without moving the detector's (init it with ``init_alias``).
+    offset_field_levels: Tuple[str, ...] = ("0",)
+    offset_field_encoder: bool = False
     # Inference: per-building offsets projected onto the image offset direction (the field's when
     # offset_field_angle, else the PBC angle head's); negative lengths become 0. All roofs of an image
     # lean the same way (eq. 1), so only the length is left to each building.
@@ -188,6 +194,10 @@ class TrainConfig:
     # fresh initialisation.
     init_from: Optional[str] = None
     init_skip: Tuple[str, ...] = ()
+    # ``"new.=old."`` pairs: a parameter the checkpoint lacks under its own name and that starts with
+    # ``new.`` is copied from ``old.`` + the rest of its name (e.g. "offset_field_encoder.=backbone.": the
+    # field's own encoder starts as a copy of the trained shared backbone).
+    init_alias: Tuple[str, ...] = ()
     # Train only the parameters whose name starts with one of these prefixes (e.g. "offset_field_head.");
     # all others are frozen. Empty: everything trains.
     train_only: Tuple[str, ...] = ()
@@ -302,6 +312,8 @@ def _field_problems(m: ModelConfig) -> List[str]:
     problems = []
     if m.offset_field and (not m.offset_field_dilations or min(m.offset_field_dilations) < 1):
         problems.append("model.offset_field_dilations must be a list of dilations >= 1, e.g. [1, 2, 4, 8]")
+    if m.offset_field and not set(m.offset_field_levels) <= {"0", "1", "2", "3"}:
+        problems.append('model.offset_field_levels must name FPN levels among "0", "1", "2", "3"')
     if m.offset_field_rois and not (m.offset_field and m.roof_mask):
         problems.append(
             "model.offset_field_rois needs a model with the offset field (model.offset_field: true) and the "
@@ -337,6 +349,11 @@ def validate(cfg: TrainConfig) -> None:
     if d.levels and d.kind != "coco":
         problems.append("data.levels needs data.kind: coco (generated tiles carry every level)")
     problems += _field_problems(m)
+    bad_alias = [a for a in cfg.init_alias if a.count("=") != 1 or not all(a.split("="))]
+    if bad_alias:
+        problems.append(
+            f'init_alias {bad_alias}: each must be "new.=old.", e.g. "offset_field_encoder.=backbone."'
+        )
     known_terms = set(LOSS_TERMS)
     bad = sorted(set(cfg.loss_terms) - known_terms)
     if bad:

@@ -159,21 +159,34 @@ def load_model(ckpt_path, device: str = "cpu", inference: Optional[Mapping[str, 
     return model.eval().to(device)
 
 
-def init_from_checkpoint(model: torch.nn.Module, path, skip=()) -> Dict[str, List[str]]:
+def init_from_checkpoint(model: torch.nn.Module, path, skip=(), alias=()) -> Dict[str, List[str]]:
     """Copy the weights of checkpoint ``path`` into ``model`` where names and shapes agree (fine-tuning).
 
     Parameters and buffers whose name starts with one of ``skip``, that the checkpoint lacks, or whose shape
-    differs keep the model's own (fresh) values. Returns the names ``loaded``, ``skipped`` (by prefix),
-    ``missing`` (not in the checkpoint), ``mismatched`` (shape) and ``unused`` (checkpoint only).
+    differs keep the model's own (fresh) values. ``alias``: ``"new.=old."`` pairs; a name the checkpoint
+    lacks that starts with ``new.`` is read from ``old.`` + the rest (counted as ``aliased``). Returns the
+    names ``loaded``, ``aliased``, ``skipped`` (by prefix), ``missing`` (not in the checkpoint),
+    ``mismatched`` (shape) and ``unused`` (checkpoint only).
     """
     st = read_checkpoint(path, prefix="init_from: ", hint="; train it first or fix the path in the config")
     src = st["model"]
     own = model.state_dict()
-    report: Dict[str, List[str]] = {"loaded": [], "skipped": [], "missing": [], "mismatched": []}
+    report: Dict[str, List[str]] = {
+        "loaded": [],
+        "aliased": [],
+        "skipped": [],
+        "missing": [],
+        "mismatched": [],
+    }
+    pairs = [tuple(a.split("=", 1)) for a in alias]
     new = {}
     for name, value in own.items():
+        old = next((o + name[len(n) :] for n, o in pairs if name.startswith(n) and name not in src), None)
         if any(name.startswith(pre) for pre in skip):
             report["skipped"].append(name)
+        elif old is not None and old in src and tuple(src[old].shape) == tuple(value.shape):
+            new[name] = src[old].to(value.device, value.dtype)
+            report["aliased"].append(name)
         elif name not in src:
             report["missing"].append(name)
         elif tuple(src[name].shape) != tuple(value.shape):
@@ -306,9 +319,10 @@ def train(
         sched.load_state_dict(st["scheduler"])
         step = int(st["step"])
     elif cfg.init_from:
-        rep = init_from_checkpoint(model, cfg.init_from, cfg.init_skip)
+        rep = init_from_checkpoint(model, cfg.init_from, cfg.init_skip, cfg.init_alias)
         print(
-            f"init_from {cfg.init_from}: {len(rep['loaded'])} tensors loaded, {len(rep['skipped'])} skipped "
+            f"init_from {cfg.init_from}: {len(rep['loaded'])} tensors loaded, {len(rep['aliased'])} by "
+            f"init_alias, {len(rep['skipped'])} skipped "
             f"(prefixes {list(cfg.init_skip)}), {len(rep['missing']) + len(rep['mismatched'])} fresh "
             f"(missing or other shape), {len(rep['unused'])} unused",
             flush=True,

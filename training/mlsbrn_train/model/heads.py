@@ -8,7 +8,7 @@ the number of active samples, so a term gated off for every sample is exactly ze
 
 from __future__ import annotations
 
-from typing import Callable, List, Optional, Sequence, Tuple
+from typing import Callable, Dict, List, Optional, Sequence, Tuple
 
 import torch
 import torch.nn.functional as F
@@ -393,6 +393,18 @@ class OffsetFieldHead(nn.Module):
 
     def forward(self, x: Tensor) -> Tensor:
         return self.out(self.body(x))
+
+
+def fuse_levels(features: Dict[str, Tensor], levels: Sequence[str]) -> Tensor:
+    """FPN ``levels`` upsampled (bilinear) to the grid of level "0" and concatenated on channels."""
+    size = features["0"].shape[-2:]
+    parts = [
+        features[k]
+        if features[k].shape[-2:] == size
+        else F.interpolate(features[k], size=size, mode="bilinear", align_corners=False)
+        for k in levels
+    ]
+    return parts[0] if len(parts) == 1 else torch.cat(parts, 1)
 
 
 def field_targets(roof_masks: Tensor, offsets_px: Tensor, size_hw: Tuple[int, int]) -> Tuple[Tensor, Tensor]:

@@ -315,13 +315,21 @@ class MLSBRN(nn.Module):
             self.angle_head = None
             self.nadir_head = None
         self.offset_field_head: Optional[nn.Module] = (
-            H.OffsetFieldHead(c, cfg.offset_field_channels, cfg.offset_field_dilations)
+            H.OffsetFieldHead(
+                c * len(cfg.offset_field_levels), cfg.offset_field_channels, cfg.offset_field_dilations
+            )
             if cfg.offset_field
+            else None
+        )
+        self.offset_field_encoder: Optional[nn.Module] = (
+            build_backbone(cfg.backbone, cfg.fpn_channels, cfg.norm, cfg.tiny_widths)
+            if cfg.offset_field and cfg.offset_field_encoder
             else None
         )
 
     # ---------------------------------------------------------------------------------------------
-    def _features(self, images: Tensor) -> Tuple[ImageList, Dict[str, Tensor]]:
+    def _features(self, images: Tensor, shared: bool = True) -> Tuple[ImageList, Dict[str, Tensor]]:
+        """Normalised, padded images and the shared FPN features (none when not ``shared``)."""
         if images.dim() != 4 or images.shape[1] != 3:
             raise ValueError(f"images must be [B, 3, H, W] RGB 0..255, got {tuple(images.shape)}")
         h, w = int(images.shape[-2]), int(images.shape[-1])
@@ -329,7 +337,15 @@ class MLSBRN(nn.Module):
         ph, pw = (-h) % 32, (-w) % 32
         if ph or pw:
             x = F.pad(x, (0, pw, 0, ph))
-        return ImageList(x, [(h, w)] * int(images.shape[0])), self.backbone(x)
+        return ImageList(x, [(h, w)] * int(images.shape[0])), (self.backbone(x) if shared else {})
+
+    def _field(self, image_list: ImageList, features: Dict[str, Tensor]) -> Optional[Tensor]:
+        """The dense offset field ``[B, 3, H/4, W/4]`` (heads.OffsetFieldHead), or None without one."""
+        if self.offset_field_head is None:
+            return None
+        if self.offset_field_encoder is not None:
+            features = self.offset_field_encoder(image_list.tensors)
+        return self.offset_field_head(H.fuse_levels(features, self.cfg.offset_field_levels))
 
     def _image_heads(self, features: Dict[str, Tensor]) -> Tuple[Optional[Tensor], Optional[Tensor]]:
         if self.angle_head is None or self.nadir_head is None:
@@ -386,9 +402,13 @@ class MLSBRN(nn.Module):
     ):
         """Training (``targets``): the loss dict, only ``loss_terms`` when given (the RPN and RoI heads are
         skipped when none of their terms is asked for). Inference: one result dict per image."""
-        image_list, features = self._features(images)
-        tan_pred, sincos_pred = self._image_heads(features)
-        field = self.offset_field_head(features["0"]) if self.offset_field_head is not None else None
+        # a field-only training stage needs neither the image heads nor (with its own encoder) the trunk
+        field_only = self.training and set(loss_terms) == {"offset_field"}
+        image_list, features = self._features(
+            images, not (field_only and self.offset_field_encoder is not None)
+        )
+        tan_pred, sincos_pred = (None, None) if field_only else self._image_heads(features)
+        field = self._field(image_list, features)
         if self.training:
             if targets is None:
                 raise ValueError("training needs targets")
