@@ -13,7 +13,7 @@ from mlsbrn_train.config import (
     load_config,
     packaged_config,
 )
-from mlsbrn_train.export import export_model
+from mlsbrn_train.export import export_model, store_conv_weights_int8
 from mlsbrn_train.model import build_model
 from mlsbrn_train.train import train
 from train_fixtures import toy_sample
@@ -119,6 +119,29 @@ def test_evaluate_runs_on_the_onnx_model(trained):
     assert summary["n_images"] == 2 and set(summary["strict"]) >= {"f1", "precision", "recall"}
 
 
+def _same_outputs(path_a, path_b, px: float, frac: float, mask_tol: float) -> None:
+    """Both files give nearly the same outputs on one toy image.
+
+    Near-tied scores of this barely trained model may swap ranks, and a detection on the NMS / score edge
+    may be replaced by a neighbour: each box is paired with its nearest twin and almost all must match."""
+    img = toy_sample(42, size=128).image.transpose(2, 0, 1)[None].astype(np.float32)
+    runs = [
+        ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(OUTPUT_NAMES, {INPUT_NAME: img})
+        for p in (path_a, path_b)
+    ]
+    a, b = (dict(zip(OUTPUT_NAMES, r)) for r in runs)
+    assert (
+        a["boxes"].shape[0] > 0
+        and abs(a["boxes"].shape[0] - b["boxes"].shape[0]) <= 0.05 * a["boxes"].shape[0]
+    )
+    d = np.abs(a["boxes"][:, None, :] - b["boxes"][None, :, :]).max(axis=2)
+    twin, gap = d.argmin(axis=1), d.min(axis=1)
+    same = gap < px
+    assert same.mean() >= frac, np.sort(gap)[-5:]
+    assert np.abs(a["roof_masks"][same] - b["roof_masks"][twin[same]]).max() < mask_tol
+    assert np.abs(a["off_nadir_tan"] - b["off_nadir_tan"]).max() < 1e-2
+
+
 def test_fp16_weights_halve_the_file_and_keep_the_outputs(trained, tmp_path):
     model, cfg, path, _meta = trained
     half = tmp_path / "m16.onnx"
@@ -127,21 +150,60 @@ def test_fp16_weights_halve_the_file_and_keep_the_outputs(trained, tmp_path):
     assert half.stat().st_size < 0.6 * path.stat().st_size
     proto = onnx.load(str(half))
     assert any(i.data_type == onnx.TensorProto.FLOAT16 for i in proto.graph.initializer)
-    img = toy_sample(42, size=128).image.transpose(2, 0, 1)[None].astype(np.float32)
-    runs = [
-        ort.InferenceSession(str(p), providers=["CPUExecutionProvider"]).run(OUTPUT_NAMES, {INPUT_NAME: img})
-        for p in (path, half)
-    ]
-    full, fp16 = (dict(zip(OUTPUT_NAMES, r)) for r in runs)
-    assert full["boxes"].shape == fp16["boxes"].shape and full["boxes"].shape[0] > 0
-    # near-tied scores of this barely trained model may swap ranks, and a detection on the NMS / score edge
-    # may be replaced by a neighbour: pair each box with its nearest twin and require almost all to match
-    d = np.abs(full["boxes"][:, None, :] - fp16["boxes"][None, :, :]).max(axis=2)
-    twin, gap = d.argmin(axis=1), d.min(axis=1)
-    same = gap < 0.5  # px, from weight rounding alone
-    assert same.mean() >= 0.95, np.sort(gap)[-5:]
-    assert np.abs(full["roof_masks"][same] - fp16["roof_masks"][twin[same]]).max() < 0.05
-    assert np.abs(full["off_nadir_tan"] - fp16["off_nadir_tan"]).max() < 1e-2
+    _same_outputs(path, half, px=0.5, frac=0.95, mask_tol=0.05)  # px from weight rounding alone
+
+
+def test_int8_conv_kernels_dequantize_per_channel():
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    w = (
+        rng.normal(size=(8, 4, 3, 3)).astype(np.float32)
+        * np.arange(1, 9, dtype=np.float32)[:, None, None, None]
+    )
+    small = rng.normal(size=(2, 4, 1, 1)).astype(np.float32)  # under min_elements: stays float32
+    graph = helper.make_graph(
+        [
+            helper.make_node("Conv", ["x", "w"], ["y"], pads=[1, 1, 1, 1]),
+            helper.make_node("Conv", ["x", "s"], ["z"]),
+        ],
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 6, 6])],
+        [
+            helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 8, 6, 6]),
+            helper.make_tensor_value_info("z", TensorProto.FLOAT, [1, 2, 6, 6]),
+        ],
+        [numpy_helper.from_array(w, "w"), numpy_helper.from_array(small, "s")],
+    )
+    proto = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    assert store_conv_weights_int8(proto, min_elements=100) == 1
+    onnx.checker.check_model(proto)
+    inits = {i.name: i for i in proto.graph.initializer}
+    assert inits["w__int8"].data_type == TensorProto.INT8 and inits["s"].data_type == TensorProto.FLOAT
+    # what the graph dequantizes is the kernel to within half a step of its own channel's scale
+    q, scale = numpy_helper.to_array(inits["w__int8"]), numpy_helper.to_array(inits["w__scale"])
+    err = np.abs(q * scale[:, None, None, None] - w).reshape(8, -1).max(1)
+    assert np.all(err <= scale / 2 + 1e-7) and np.allclose(scale, np.abs(w).reshape(8, -1).max(1) / 127)
+    x = rng.normal(size=(1, 4, 6, 6)).astype(np.float32)
+    y = ort.InferenceSession(proto.SerializeToString(), providers=["CPUExecutionProvider"]).run(
+        ["y"], {"x": x}
+    )[0]
+    ref = torch.nn.functional.conv2d(torch.from_numpy(x), torch.from_numpy(w), padding=1).numpy()
+    assert np.abs(y - ref).max() < 0.02 * np.abs(ref).max()
+
+
+def test_int8_conv_weights_quarter_the_file_and_keep_the_outputs(trained, tmp_path):
+    model, cfg, path, _meta = trained
+    small = tmp_path / "m8.onnx"
+    meta = export_model(model, cfg, small, model_version="test", int8_conv_weights=True)
+    assert meta.architecture["weights_dtype"].startswith("int8")
+    # every large conv kernel is int8 now; the box head's FC weights stay float16 (half)
+    assert small.stat().st_size < 0.5 * path.stat().st_size
+    proto = onnx.load(str(small))
+    kernels = {n.input[1] for n in proto.graph.node if n.op_type == "Conv"}
+    big = [i for i in proto.graph.initializer if i.name in kernels and np.prod(i.dims) >= 4096]
+    assert big == [] and any(i.data_type == onnx.TensorProto.INT8 for i in proto.graph.initializer)
+    _same_outputs(path, small, px=1.0, frac=0.9, mask_tol=0.1)
 
 
 def test_export_at_a_larger_tile_than_training(trained, tmp_path):

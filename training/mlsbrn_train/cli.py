@@ -83,6 +83,7 @@ def _cmd_export(args) -> int:
         max_building_px=args.max_building_px,
         inference=parse_inference_options(args.inference),
         footprint_source=args.footprint_source,
+        int8_conv_weights=args.int8_conv_weights,
     )
     print(
         f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
@@ -168,6 +169,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--fp16-weights",
         action="store_true",
         help="store weights as float16 (half the file; computed in float32)",
+    )
+    x.add_argument(
+        "--int8-conv-weights",
+        action="store_true",
+        help="store conv kernels as int8 per channel and the rest as float16 (about a quarter of the "
+        "file; computed in float32)",
     )
     x.add_argument(
         "--tile-size",

@@ -142,6 +142,50 @@ def store_weights_fp16(proto, min_elements: int = 4096) -> int:
     return len(casts)
 
 
+def store_conv_weights_int8(proto, min_elements: int = 4096) -> int:
+    """Store the large float32 Conv kernels of ``proto`` as int8, per output channel (symmetric, scale =
+    max |w| / 127), each dequantized back to float32 in the graph (``DequantizeLinear``, axis 0).
+
+    Weight-only: activations and arithmetic stay float32, so only the file shrinks (a quarter of float32
+    for those kernels); the rounding of the weights is the whole accuracy cost. Returns the number of
+    kernels converted; run :func:`store_weights_fp16` after it for the other weights.
+    """
+    from onnx import TensorProto, helper, numpy_helper
+
+    kernels = {n.input[1] for n in proto.graph.node if n.op_type == "Conv" and len(n.input) > 1}
+    deq = []
+    for init in proto.graph.initializer:
+        if init.data_type != TensorProto.FLOAT or init.name not in kernels:
+            continue
+        arr = numpy_helper.to_array(init)
+        if arr.ndim != 4 or arr.size < min_elements:
+            continue
+        name = init.name
+        scale = np.abs(arr).reshape(arr.shape[0], -1).max(1) / 127.0
+        scale = np.where(scale > 0, scale, 1.0).astype(np.float32)
+        q = np.clip(np.round(arr / scale[:, None, None, None]), -127, 127).astype(np.int8)
+        init.CopyFrom(numpy_helper.from_array(q, f"{name}__int8"))
+        proto.graph.initializer.extend(
+            [
+                numpy_helper.from_array(scale, f"{name}__scale"),
+                numpy_helper.from_array(np.zeros(arr.shape[0], np.int8), f"{name}__zero"),
+            ]
+        )
+        deq.append(
+            helper.make_node(
+                "DequantizeLinear",
+                [f"{name}__int8", f"{name}__scale", f"{name}__zero"],
+                [name],
+                axis=0,
+                name=f"{name}__dequantize",
+            )
+        )
+    nodes = deq + list(proto.graph.node)
+    del proto.graph.node[:]
+    proto.graph.node.extend(nodes)
+    return len(deq)
+
+
 def export_model(
     model: MLSBRN,
     cfg,
@@ -153,10 +197,13 @@ def export_model(
     tile_size: Optional[int] = None,
     max_building_px: Optional[int] = None,
     footprint_source: str = "rofe",
+    int8_conv_weights: bool = False,
 ):
     """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`.
 
-    ``fp16_weights`` stores the weights as float16 (see :func:`store_weights_fp16`), halving the file.
+    ``fp16_weights`` stores the weights as float16 (see :func:`store_weights_fp16`), halving the file;
+    ``int8_conv_weights`` stores the Conv kernels as int8 (:func:`store_conv_weights_int8`) and the other
+    weights as float16, about a quarter of the float32 file.
     ``tile_size`` is the exported input side in pixels (default: the training tile). The network is fully
     convolutional, so a larger inference tile than the training tile is fine and means fewer overlapping
     tiles per scene; ``max_building_px`` sets the tile overlap the core uses (default: half the tile);
@@ -191,7 +238,13 @@ def export_model(
             )
     proto = onnx.load_from_string(buf.getvalue())
     meta = metadata_for(model, cfg, model_version, step, tile, max_building_px, footprint_source)
-    if fp16_weights:
+    if int8_conv_weights:
+        store_conv_weights_int8(proto)
+        store_weights_fp16(proto)
+        meta.architecture["weights_dtype"] = (
+            "int8 conv kernels per channel, float16 others (computed in float32)"
+        )
+    elif fp16_weights:
         store_weights_fp16(proto)
         meta.architecture["weights_dtype"] = "float16 (computed in float32)"
     for k, v in meta.to_props().items():
@@ -217,6 +270,7 @@ def export_onnx(
     max_building_px: Optional[int] = None,
     inference: Optional[Dict[str, bool]] = None,
     footprint_source: str = "rofe",
+    int8_conv_weights: bool = False,
 ) -> ModelMetadata:
     """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`;
     ``inference`` overrides inference-only model keys, see :data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
@@ -234,6 +288,7 @@ def export_onnx(
         tile_size=tile_size,
         max_building_px=max_building_px,
         footprint_source=footprint_source,
+        int8_conv_weights=int8_conv_weights,
     )
 
 
@@ -243,6 +298,7 @@ __all__ = [
     "export_onnx",
     "metadata_for",
     "scale_limits_to_tile",
+    "store_conv_weights_int8",
     "store_weights_fp16",
     "Path",
 ]
