@@ -2,8 +2,8 @@
 # The recipe of the shipped default model, in three stages on the same generated tiles:
 #   stage 1: default_30_30_40.yaml, a 30/30/40 mix of X^OH / X^H / X^N, from scratch  -> runs/default
 #   stage 2: default_finetune.yaml, a 50/25/25 mix, from stage 1 with new PBC heads  -> runs/default_ft
-#   stage 3: default_field.yaml, stage 2 frozen, the dense offset field trained on its X^OH images
-#                                                                                     -> runs/default_field
+#   stage 3: default_field.yaml, stage 2 frozen, the dense offset field (its own encoder, a copy of the
+#            stage-2 trunk) trained on its X^OH images                                -> runs/default_field
 # then export to ONNX (image angle, per-building offsets from the field, projected onto that angle; the
 # core draws footprints from the roof moved back by the offset unless told otherwise) and evaluate on
 # held-out synthetic scenes.
@@ -38,8 +38,9 @@ stage "$CONFIGS/default_field.yaml" runs/default_field   # init_from: runs/defau
 
 # trained on 256 px tiles, exported for 512 px inference tiles (fewer overlaps; see docs/model-card.md)
 R=runs/default_field
-$PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --fp16-weights --overwrite \
-  --model-version "${VERSION:-0.3.0}" --tile-size 512 --max-building-px 160 \
+# int8 conv kernels, float16 other weights (computed in float32): 27 MB instead of 50 MB with float16 only
+$PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --int8-conv-weights --overwrite \
+  --model-version "${VERSION:-0.4.0}" --tile-size 512 --max-building-px 160 \
   --inference offset_field_rois=true --inference offset_project=true --footprint-source roof_offset
 $PY/mlsbrn-train evaluate $R/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
   --n 16 --json $R/eval.json --overwrite

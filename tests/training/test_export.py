@@ -181,7 +181,7 @@ def test_int8_conv_kernels_dequantize_per_channel():
     inits = {i.name: i for i in proto.graph.initializer}
     assert inits["w__int8"].data_type == TensorProto.INT8 and inits["s"].data_type == TensorProto.FLOAT
     # what the graph dequantizes is the kernel to within half a step of its own channel's scale
-    q, scale = numpy_helper.to_array(inits["w__int8"]), numpy_helper.to_array(inits["w__scale"])
+    q, scale = numpy_helper.to_array(inits["w__int8"]), numpy_helper.to_array(inits["w__scale"]).reshape(-1)
     err = np.abs(q * scale[:, None, None, None] - w).reshape(8, -1).max(1)
     assert np.all(err <= scale / 2 + 1e-7) and np.allclose(scale, np.abs(w).reshape(8, -1).max(1) / 127)
     x = rng.normal(size=(1, 4, 6, 6)).astype(np.float32)

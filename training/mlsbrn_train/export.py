@@ -144,16 +144,18 @@ def store_weights_fp16(proto, min_elements: int = 4096) -> int:
 
 def store_conv_weights_int8(proto, min_elements: int = 4096) -> int:
     """Store the large float32 Conv kernels of ``proto`` as int8, per output channel (symmetric, scale =
-    max |w| / 127), each dequantized back to float32 in the graph (``DequantizeLinear``, axis 0).
+    max |w| / 127), each turned back into float32 in the graph by a ``Cast`` and a ``Mul`` by its scales.
 
     Weight-only: activations and arithmetic stay float32, so only the file shrinks (a quarter of float32
-    for those kernels); the rounding of the weights is the whole accuracy cost. Returns the number of
-    kernels converted; run :func:`store_weights_fp16` after it for the other weights.
+    for those kernels); the rounding of the weights is the whole accuracy cost. Cast and Mul of constants
+    are folded by onnxruntime when the session is built (a ``DequantizeLinear`` is not: it would run on
+    every call). Returns the number of kernels converted; run :func:`store_weights_fp16` after it for the
+    other weights.
     """
     from onnx import TensorProto, helper, numpy_helper
 
     kernels = {n.input[1] for n in proto.graph.node if n.op_type == "Conv" and len(n.input) > 1}
-    deq = []
+    nodes = []
     for init in proto.graph.initializer:
         if init.data_type != TensorProto.FLOAT or init.name not in kernels:
             continue
@@ -162,28 +164,21 @@ def store_conv_weights_int8(proto, min_elements: int = 4096) -> int:
             continue
         name = init.name
         scale = np.abs(arr).reshape(arr.shape[0], -1).max(1) / 127.0
-        scale = np.where(scale > 0, scale, 1.0).astype(np.float32)
-        q = np.clip(np.round(arr / scale[:, None, None, None]), -127, 127).astype(np.int8)
+        scale = np.where(scale > 0, scale, 1.0).astype(np.float32).reshape(-1, 1, 1, 1)
+        q = np.clip(np.round(arr / scale), -127, 127).astype(np.int8)
         init.CopyFrom(numpy_helper.from_array(q, f"{name}__int8"))
-        proto.graph.initializer.extend(
-            [
-                numpy_helper.from_array(scale, f"{name}__scale"),
-                numpy_helper.from_array(np.zeros(arr.shape[0], np.int8), f"{name}__zero"),
-            ]
-        )
-        deq.append(
+        proto.graph.initializer.append(numpy_helper.from_array(scale, f"{name}__scale"))
+        nodes += [
             helper.make_node(
-                "DequantizeLinear",
-                [f"{name}__int8", f"{name}__scale", f"{name}__zero"],
-                [name],
-                axis=0,
-                name=f"{name}__dequantize",
-            )
-        )
-    nodes = deq + list(proto.graph.node)
+                "Cast", [f"{name}__int8"], [f"{name}__f32"], to=TensorProto.FLOAT, name=f"{name}__cast"
+            ),
+            helper.make_node("Mul", [f"{name}__f32", f"{name}__scale"], [name], name=f"{name}__dequantize"),
+        ]
+    n_kernels = len(nodes) // 2
+    nodes += list(proto.graph.node)
     del proto.graph.node[:]
     proto.graph.node.extend(nodes)
-    return len(deq)
+    return n_kernels
 
 
 def export_model(

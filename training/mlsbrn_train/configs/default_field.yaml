@@ -1,19 +1,22 @@
 # Stage 3 of the shipped default model (scripts/train_default.sh): the dense offset field.
-# Stage 2 (default_finetune.yaml) is frozen; only the new field head trains, on the X^OH images of the same
-# 50/25/25 split (the only level whose offsets supervise it), with the offset-field loss alone (the RPN
-# and RoI heads are skipped in this stage, so a step costs a backbone forward and the head).
+# The detector of stage 2 (default_finetune.yaml) is frozen; the field head and its own encoder (a copy
+# of the stage-2 ResNet-18 + FPN, init_alias) train on the X^OH images of the same 50/25/25 split (the only
+# level whose offsets supervise it), with the offset-field loss alone (the RPN, the RoI heads, the image
+# heads and the shared trunk are skipped in this stage, so a step costs the field encoder and the head).
 # Why: the RoI offset head reads one 7x7 pooled box and its per-building directions stayed 52 deg off;
 # the PBC angle head, even with its three faults fixed, learned one constant angle. The field gets a
 # sample from every roof cell, and the image offset angle is its roof-weighted mean
-# (model.offset_field_angle). The two other inference keys stay off here and are set at export
-# (scripts/train_default.sh: --inference offset_field_rois=true --inference offset_project=true), after
-# all four combinations were compared on held-out scenes (docs/model-card.md); they do not change training.
+# (model.offset_field_angle). Its own encoder (0.4.0): on the frozen detector features (0.3.0) the field's
+# per-building lengths stayed about 0.4 of the truth. The two other inference keys stay off here and are
+# set at export (scripts/train_default.sh: --inference offset_field_rois=true --inference
+# offset_project=true); they do not change training.
 name: mlsbrn-default
-seed: 3
+seed: 5
 log_every: 20
 ckpt_every: 250
 init_from: runs/default_ft/last.pt
-train_only: [offset_field_head.]
+train_only: [offset_field_head., offset_field_encoder.]
+init_alias: ["offset_field_encoder.=backbone."]
 loss_terms: [offset_field]
 model:
   backbone: resnet18
@@ -45,6 +48,7 @@ model:
   offset_field_dilations: [1, 2, 4, 8]
   offset_field_angle: true
   offset_field_rois: false
+  offset_field_encoder: true
 data:
   kind: coco
   annotations: runs/synth256/mix_50_25_25.json
@@ -55,10 +59,10 @@ data:
   augment:
     scale_jitter: [0.85, 1.2]
 schedule:
-  steps: 5000
+  steps: 8000
   batch_size: 4
   optimizer: adamw
-  lr: 0.002
+  lr: 0.001
   weight_decay: 0.0001
   warmup_iters: 100
   grad_clip: 20.0
