@@ -407,24 +407,23 @@ def merge_tiles(
 
 def image_angles(results: Sequence[TileBuildings]) -> Tuple[float, Tuple[float, float]]:
     """Image-level PBC prediction: the tiles' predictions averaged, each weighted by the summed offset
-    length (model px) of its buildings, or by its detection count where a tile's offsets are all zero.
+    length (model px) of its buildings (by its detection count when every tile's offsets are zero).
 
     A tile whose roofs lean a few pixels says little about the direction they lean in; one with tall
     buildings says much, so offset length, not building count, is the weight.
     """
-    tans, sc, w = [], [], []
+    tans, sc, lengths, counts = [], [], [], []
     for r in results:
         if r.skipped or not np.isfinite(r.off_nadir_tan):
             continue
         tans.append(r.off_nadir_tan)
         sc.append(r.offset_angle_sincos)
         off = np.asarray(r.offsets_model, dtype=np.float64).reshape(-1, 2)
-        length = float(np.hypot(off[:, 0], off[:, 1]).sum()) if len(off) else 0.0
-        w.append((length, max(r.n_detections, 0)))
+        lengths.append(float(np.hypot(off[:, 0], off[:, 1]).sum()))
+        counts.append(max(r.n_detections, 0))
     if not tans:
         return float("nan"), (float("nan"), float("nan"))
-    lengths, counts = (np.asarray(c, dtype=np.float64) for c in zip(*w))
-    wa = lengths if lengths.sum() > 0 else counts
+    wa = np.asarray(lengths if sum(lengths) > 0 else counts, dtype=np.float64)
     if wa.sum() <= 0:
         wa = np.ones_like(wa)
     t = float(np.average(tans, weights=wa))

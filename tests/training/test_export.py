@@ -142,15 +142,33 @@ def _same_outputs(path_a, path_b, px: float, frac: float, mask_tol: float) -> No
     assert np.abs(a["off_nadir_tan"] - b["off_nadir_tan"]).max() < 1e-2
 
 
-def test_fp16_weights_halve_the_file_and_keep_the_outputs(trained, tmp_path):
+@pytest.mark.parametrize(
+    "options, dtype, stored, max_ratio, px, frac, mask_tol",
+    [
+        (dict(fp16_weights=True), "float16", onnx.TensorProto.FLOAT16, 0.6, 0.5, 0.95, 0.05),
+        # conv kernels int8; the box head's FC weights stay float16 (half), so not quite a quarter
+        (dict(int8_conv_weights=True), "int8", onnx.TensorProto.INT8, 0.5, 1.0, 0.9, 0.1),
+    ],
+    ids=["fp16", "int8"],
+)
+def test_smaller_weights_shrink_the_file_and_keep_the_outputs(
+    trained, tmp_path, options, dtype, stored, max_ratio, px, frac, mask_tol
+):
     model, cfg, path, _meta = trained
-    half = tmp_path / "m16.onnx"
-    meta = export_model(model, cfg, half, model_version="test", fp16_weights=True)
-    assert meta.architecture["weights_dtype"].startswith("float16")
-    assert half.stat().st_size < 0.6 * path.stat().st_size
-    proto = onnx.load(str(half))
-    assert any(i.data_type == onnx.TensorProto.FLOAT16 for i in proto.graph.initializer)
-    _same_outputs(path, half, px=0.5, frac=0.95, mask_tol=0.05)  # px from weight rounding alone
+    small = tmp_path / f"{dtype}.onnx"
+    meta = export_model(model, cfg, small, model_version="test", **options)
+    assert meta.architecture["weights_dtype"].startswith(dtype)
+    assert small.stat().st_size < max_ratio * path.stat().st_size
+    proto = onnx.load(str(small))
+    assert any(i.data_type == stored for i in proto.graph.initializer)
+    # no large weight is left in float32
+    big = [
+        i.name
+        for i in proto.graph.initializer
+        if i.data_type == onnx.TensorProto.FLOAT and np.prod(i.dims) >= 4096
+    ]
+    assert big == []
+    _same_outputs(path, small, px=px, frac=frac, mask_tol=mask_tol)  # px from weight rounding alone
 
 
 def test_int8_conv_kernels_dequantize_per_channel():
@@ -190,20 +208,6 @@ def test_int8_conv_kernels_dequantize_per_channel():
     )[0]
     ref = torch.nn.functional.conv2d(torch.from_numpy(x), torch.from_numpy(w), padding=1).numpy()
     assert np.abs(y - ref).max() < 0.02 * np.abs(ref).max()
-
-
-def test_int8_conv_weights_quarter_the_file_and_keep_the_outputs(trained, tmp_path):
-    model, cfg, path, _meta = trained
-    small = tmp_path / "m8.onnx"
-    meta = export_model(model, cfg, small, model_version="test", int8_conv_weights=True)
-    assert meta.architecture["weights_dtype"].startswith("int8")
-    # every large conv kernel is int8 now; the box head's FC weights stay float16 (half)
-    assert small.stat().st_size < 0.5 * path.stat().st_size
-    proto = onnx.load(str(small))
-    kernels = {n.input[1] for n in proto.graph.node if n.op_type == "Conv"}
-    big = [i for i in proto.graph.initializer if i.name in kernels and np.prod(i.dims) >= 4096]
-    assert big == [] and any(i.data_type == onnx.TensorProto.INT8 for i in proto.graph.initializer)
-    _same_outputs(path, small, px=1.0, frac=0.9, mask_tol=0.1)
 
 
 def test_export_at_a_larger_tile_than_training(trained, tmp_path):
