@@ -127,10 +127,14 @@ def test_inference_angle_and_roi_offsets_come_from_the_field():
     torch.manual_seed(0)
     model = build_model(ModelConfig(**FIELD, score_thresh=0.0)).eval()
     image = torch.rand(1, 3, 128, 128) * 255
+    angle_calls = []
+    hook = model.angle_head.register_forward_hook(lambda *a: angle_calls.append(1))
     with torch.no_grad():
         _, feats = model._features(image)
         field = model.offset_field_head(feats["0"])
         out = model(image)[0]
+        assert not angle_calls  # the field supplies the angle: the PBC angle head is not run
+        hook.remove()
         want = H.offset_to_sincos(H.field_image_offset(field))[0]
         assert torch.allclose(out["offset_angle_sincos"], want, atol=1e-5)
         assert not torch.allclose(
@@ -142,14 +146,38 @@ def test_inference_angle_and_roi_offsets_come_from_the_field():
         assert not torch.allclose(out["offsets"], rois, atol=1e-3)  # off: the RoI offset head's
         model.cfg.offset_field_rois = True
         out2 = model(image)[0]
+        model.cfg.offset_field_gain = 1.5
+        out_gain = model(image)[0]
+        model.cfg.offset_field_gain = 1.0
         model.cfg.offset_project = True
         out3 = model(image)[0]
     assert torch.allclose(out2["offsets"], rois, atol=1e-3)
+    # the gain scales the field's per-building offsets and nothing else
+    assert torch.allclose(out_gain["offsets"], 1.5 * rois, atol=1e-3)
+    assert torch.equal(out_gain["boxes"], out2["boxes"]) and torch.equal(out_gain["heights"], out2["heights"])
     # projected: every offset lies along the image direction the model outputs, with its length there
     d = H.sincos_to_direction(out3["offset_angle_sincos"])
     assert torch.allclose(out3["offsets"], H.project_offsets(rois, d.expand(k, 2)), atol=1e-3)
     cross = out3["offsets"][:, 0] * d[1] - out3["offsets"][:, 1] * d[0]
     assert float(cross.abs().max()) < 1e-3 and float((out3["offsets"] @ d).min()) >= 0
+
+
+@pytest.mark.parametrize("levels, runs", [(["OH", "N"], False), (["OH", "H"], True)])
+def test_a_detector_stage_skips_the_field_unless_x_h_pseudo_boxes_need_its_angle(levels, runs):
+    model = build_model(ModelConfig(**FIELD)).train()
+    calls = []
+    model.offset_field_head.register_forward_hook(lambda *a: calls.append(1))
+    losses = model(*_batch(levels), loss_terms=("box_cls", "box_reg"))
+    assert set(losses) == {"box_cls", "box_reg"} and float(losses["box_cls"].detach()) > 0
+    assert bool(calls) == runs
+    calls.clear()
+    model(*_batch(levels))  # all terms: the field's own loss needs it
+    assert calls
+    model.eval()
+    calls.clear()
+    with torch.no_grad():
+        model(_batch(levels)[0])
+    assert calls  # inference always runs it
 
 
 def test_freeze_except_and_a_frozen_trunk_stage(tmp_path):
@@ -202,13 +230,18 @@ def test_data_levels_draws_only_those_images(tmp_path):
 
 
 def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_path):
-    assert parse_inference_options(["offset_project=true", "offset_field_rois=off"]) == {
+    assert parse_inference_options(
+        ["offset_project=true", "offset_field_rois=off", "offset_field_gain=1.4"]
+    ) == {
         "offset_project": True,
         "offset_field_rois": False,
+        "offset_field_gain": 1.4,
     }
-    for bad in ("offset_project", "height=true", "offset_project=maybe"):
+    for bad in ("offset_project", "height=true", "offset_project=maybe", "offset_field_gain=big"):
         with pytest.raises(InputError, match="--inference"):
             parse_inference_options([bad])
+    with pytest.raises(InputError, match="offset_field_gain must be a positive number"):
+        apply_inference_options(ModelConfig(**FIELD), {"offset_field_gain": 0.0})
     cfg = TrainConfig(
         model=ModelConfig(**FIELD),
         data=DataConfig(tile_size=96),
@@ -221,6 +254,7 @@ def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_p
     assert projected.cfg.offset_project and projected.cfg_full.model.offset_project
     out = tmp_path / "m.onnx"
     args = ["export", str(tmp_path / "last.pt"), "-o", str(out), "--inference", "offset_project=true"]
+    args += ["--inference", "offset_field_gain=1.25"]
     assert main(args + ["--footprint-source", "roof_offset"]) == 0
     import onnx
 
@@ -229,6 +263,7 @@ def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_p
         "offset_field_angle": True,
         "offset_field_rois": False,
         "offset_project": True,
+        "offset_field_gain": 1.25,
     }
     assert meta.architecture["heads"]["offset_field"] is True
     assert meta.footprint_source == "roof_offset"

@@ -113,7 +113,7 @@ def _add_inference_option(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="KEY=VALUE",
         help="inference-only model option of a checkpoint, repeatable: offset_field_angle, offset_field_rois, "
-        "offset_project (true/false)",
+        "offset_project (true/false), offset_field_gain (a number)",
     )
 
 

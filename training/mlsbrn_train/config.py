@@ -12,9 +12,10 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Type, TypeVar
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Tuple, Type, TypeVar, Union
 
 from mlsbrn_geo.errors import InputError
 
@@ -104,6 +105,10 @@ class ModelConfig:
     # offset_field_angle, else the PBC angle head's); negative lengths become 0. All roofs of an image
     # lean the same way (eq. 1), so only the length is left to each building.
     offset_project: bool = False
+    # Inference: per-building field offsets (``offset_field_rois``) multiplied by this gain. The field's
+    # regression comes out short after a CPU-sized schedule (about 0.6-0.7 of the true length at every
+    # length, measured on roof cells), so the shipped export sets a gain chosen on the validation split.
+    offset_field_gain: float = 1.0
     pbc_nadir_convs: int = 6  # paper 8
     mask_size: int = 28
     score_thresh: float = 0.05
@@ -277,12 +282,17 @@ def list_packaged() -> List[str]:
 
 #: ModelConfig keys that change inference only (no parameter shapes, no training loss): a checkpoint can
 #: be evaluated and exported with other values (``mlsbrn-train export/evaluate --inference KEY=VALUE``).
-INFERENCE_KEYS = ("offset_field_angle", "offset_field_rois", "offset_project")
+INFERENCE_KEYS = ("offset_field_angle", "offset_field_rois", "offset_project", "offset_field_gain")
+#: the inference-only keys that take a number (the others are true/false)
+INFERENCE_NUMBERS = ("offset_field_gain",)
+
+InferenceValue = Union[bool, float]
 
 
-def parse_inference_options(items: Sequence[str]) -> Dict[str, bool]:
-    """``["offset_project=true", ...]`` -> ``{"offset_project": True, ...}``; a clear error otherwise."""
-    out: Dict[str, bool] = {}
+def parse_inference_options(items: Sequence[str]) -> Dict[str, InferenceValue]:
+    """``["offset_project=true", "offset_field_gain=1.4"]`` -> ``{"offset_project": True,
+    "offset_field_gain": 1.4}``; a clear error otherwise."""
+    out: Dict[str, InferenceValue] = {}
     for item in items:
         key, sep, value = str(item).partition("=")
         key, value = key.strip(), value.strip().lower()
@@ -290,18 +300,32 @@ def parse_inference_options(items: Sequence[str]) -> Dict[str, bool]:
             raise InputError(
                 f"--inference {item!r}: give KEY=VALUE with KEY one of {', '.join(INFERENCE_KEYS)}"
             )
+        if key in INFERENCE_NUMBERS:
+            try:
+                out[key] = float(value)
+            except ValueError:
+                raise InputError(f"--inference {item!r}: the value must be a number") from None
+            continue
         if value not in ("true", "false", "on", "off", "1", "0", "yes", "no"):
             raise InputError(f"--inference {item!r}: the value must be true or false")
         out[key] = value in ("true", "on", "1", "yes")
     return out
 
 
-def apply_inference_options(model_cfg: ModelConfig, options: Mapping[str, bool]) -> None:
+def inference_values(model_cfg: ModelConfig) -> Dict[str, InferenceValue]:
+    """The inference-only keys of ``model_cfg`` (numbers as float, the rest as bool)."""
+    return {
+        k: float(getattr(model_cfg, k)) if k in INFERENCE_NUMBERS else bool(getattr(model_cfg, k))
+        for k in INFERENCE_KEYS
+    }
+
+
+def apply_inference_options(model_cfg: ModelConfig, options: Mapping[str, InferenceValue]) -> None:
     """Set inference-only keys (:data:`INFERENCE_KEYS`) on ``model_cfg`` in place, then re-validate."""
     for key, value in options.items():
         if key not in INFERENCE_KEYS:
             raise InputError(f"{key} is not an inference-only model key ({', '.join(INFERENCE_KEYS)})")
-        setattr(model_cfg, key, bool(value))
+        setattr(model_cfg, key, float(value) if key in INFERENCE_NUMBERS else bool(value))
     problems = _field_problems(model_cfg)
     if problems:
         raise InputError("invalid inference options: " + "; ".join(problems))
@@ -314,6 +338,8 @@ def _field_problems(m: ModelConfig) -> List[str]:
         problems.append("model.offset_field_dilations must be a list of dilations >= 1, e.g. [1, 2, 4, 8]")
     if m.offset_field and not set(m.offset_field_levels) <= {"0", "1", "2", "3"}:
         problems.append('model.offset_field_levels must name FPN levels among "0", "1", "2", "3"')
+    if not (m.offset_field_gain > 0 and math.isfinite(m.offset_field_gain)):
+        problems.append(f"model.offset_field_gain must be a positive number, got {m.offset_field_gain}")
     if m.offset_field_rois and not (m.offset_field and m.roof_mask):
         problems.append(
             "model.offset_field_rois needs a model with the offset field (model.offset_field: true) and the "

@@ -24,7 +24,7 @@ from mlsbrn_geo.errors import OutputError
 from mlsbrn_geo.io_atomic import atomic_path, check_writable
 
 from . import __version__
-from .config import INFERENCE_KEYS
+from .config import inference_values
 from .model import MLSBRN
 from .model.mlsbrn import count_parameters
 
@@ -95,7 +95,7 @@ def metadata_for(
                 "height_convs": m.height_convs,
                 "offset_field": m.offset_field,
             },
-            "inference": {k: bool(getattr(m, k)) for k in INFERENCE_KEYS},
+            "inference": inference_values(m),
             "opset": OPSET,
         },
     )

@@ -122,7 +122,7 @@ class BuildingRoIHeads(RoIHeads):
             out["offset_branches"] = None
             out["offset_enc"] = None
         if field is not None and roof is not None and self.cfg.offset_field_rois:
-            px = H.field_roi_offsets(field, boxes, torch.sigmoid(roof))
+            px = H.field_roi_offsets(field, boxes, torch.sigmoid(roof)) * float(self.cfg.offset_field_gain)
             out["offset_enc"] = H.encode_offsets(px, ref)
         if direction is not None and out["offset_enc"] is not None:
             per_roi = torch.cat([direction[i : i + 1].expand(b.shape[0], 2) for i, b in enumerate(boxes)], 0)
@@ -347,11 +347,24 @@ class MLSBRN(nn.Module):
             features = self.offset_field_encoder(image_list.tensors)
         return self.offset_field_head(H.fuse_levels(features, self.cfg.offset_field_levels))
 
-    def _image_heads(self, features: Dict[str, Tensor]) -> Tuple[Optional[Tensor], Optional[Tensor]]:
+    def _needs_field(self, targets: Optional[List[Dict[str, Tensor]]], loss_terms: Sequence[str]) -> bool:
+        """Whether a forward pass needs the offset field: always in inference; in training for its own loss
+        or for the pseudo boxes of X^H images (they lean along the field's image angle). A detector stage
+        with other ``loss_terms`` on X^OH / X^N images skips it (and its encoder)."""
+        if not self.training or not loss_terms or "offset_field" in loss_terms:
+            return True
+        h = lv.LEVEL_INDEX["H"]
+        return self.cfg.offset_field_angle and any(int(t["level"]) == h for t in targets or ())
+
+    def _image_heads(
+        self, features: Dict[str, Tensor], angle: bool = True
+    ) -> Tuple[Optional[Tensor], Optional[Tensor]]:
+        """PBC outputs: off-nadir tan ``[B]`` and offset-angle (sin, cos) ``[B, 2]`` (None without the
+        heads; the angle also None when not ``angle``)."""
         if self.angle_head is None or self.nadir_head is None:
             return None, None
         f = features["0"]
-        return self.nadir_head(f), self.angle_head(f)
+        return self.nadir_head(f), (self.angle_head(f) if angle else None)
 
     def detection_targets(
         self,
@@ -407,8 +420,14 @@ class MLSBRN(nn.Module):
         image_list, features = self._features(
             images, not (field_only and self.offset_field_encoder is not None)
         )
-        tan_pred, sincos_pred = (None, None) if field_only else self._image_heads(features)
-        field = self._field(image_list, features)
+        # in inference the field's roof-weighted mean replaces the PBC angle head's output: not run then
+        angle_from_field = (
+            not self.training and self.offset_field_head is not None and self.cfg.offset_field_angle
+        )
+        tan_pred, sincos_pred = (
+            (None, None) if field_only else self._image_heads(features, angle=not angle_from_field)
+        )
+        field = self._field(image_list, features) if self._needs_field(targets, loss_terms) else None
         if self.training:
             if targets is None:
                 raise ValueError("training needs targets")

@@ -1,0 +1,62 @@
+# Stage 4 of the shipped default model (scripts/train_default.sh): the detector on whole scenes.
+# Stages 1-2 train on 256 px tiles of the 50/25/25 mix, where a large or tall building is often cut by
+# the tile edge and, in its X^N images, labelled with a pseudo box around its footprint only; on held-out
+# 512 px scenes the RPN then proposed no box at IoU 0.5 for 31-51 % of the mid-rise, high-rise and mixed
+# buildings of 500 px and more, and high-rise scenes were never in training. Here the RPN, the box head,
+# the roof mask head and the height head train on 512 px scenes rendered on the fly with exact building
+# boxes (X^OH), all four city styles, off-nadir 5-40 deg. The backbone stays frozen, so the offset, ROFE
+# and PBC heads keep their inputs; the offset field is not touched (its loss is not asked for, and a
+# stage without the field loss skips the field and its encoder).
+name: mlsbrn-default
+seed: 11
+log_every: 20
+ckpt_every: 100
+init_from: runs/default_field/last.pt
+train_only: [rpn., roi_heads.box_head., roi_heads.box_predictor., roi_heads.roof_head., roi_heads.height_head.]
+loss_terms: [rpn_objectness, rpn_box, box_cls, box_reg, roof_mask, height]
+model:
+  backbone: resnet18
+  fpn_channels: 64
+  anchor_scale: 4
+  rpn_pre_nms_train: 600
+  rpn_post_nms_train: 300
+  rpn_pre_nms_test: 400
+  rpn_post_nms_test: 200
+  rpn_batch_per_image: 128
+  roi_batch_per_image: 128
+  box_fc: 256
+  mask_convs: 2
+  mask_channels: 64
+  offset_convs: 2
+  offset_channels: 64
+  offset_fc: 256
+  rofe_convs: 2
+  rofe_channels: 32
+  rofe_warp: true
+  height_convs: 2
+  height_channels: 64
+  height_fc: 256
+  pbc_channels: 48
+  pbc_norm: false
+  detections_per_img: 150
+  offset_field: true
+  offset_field_channels: 64
+  offset_field_dilations: [1, 2, 4, 8]
+  offset_field_angle: true
+  offset_field_rois: false
+  offset_field_encoder: true
+data:
+  kind: synthetic
+  tile_size: 512
+  styles: [suburb, midrise, highrise, mixed]
+  gsd_m: 0.5
+  off_nadir_deg: [5.0, 40.0]
+  augment:
+    scale_jitter: [0.85, 1.2]
+schedule:
+  steps: 5000
+  batch_size: 2
+  lr: 0.004
+  warmup_iters: 50
+  grad_clip: 35.0
+  milestones: [0.7, 0.9]
