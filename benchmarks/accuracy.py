@@ -4,7 +4,9 @@ Scenes are rendered with seeds never used in training (training tiles use seeds 
 at 900000), for every city style and off-nadir angles in 5-40 deg; each is written as a GeoTIFF, run
 through ``mlsbrn_geo.api.reconstruct`` exactly as a user would, and compared in map coordinates with its
 truth: strict and reference F1/P/R at IoU 0.5, offset EPE (px), height MAE/RMSE (m), offset-angle MAE
-(deg) and off-nadir error (tan). Prints one JSON document (overall and per style).
+(deg) and off-nadir error (tan), and where recall is lost (``error_budget``: roofs found, footprints
+with the true offsets, footprints; :class:`mlsbrn_geo.evaluate.ErrorBudget`). Prints one JSON document
+(overall and per style).
 
     python benchmarks/accuracy.py --model mlsbrn_geo/data/models/default.onnx --scenes 12 --size 512
 """
@@ -23,7 +25,7 @@ from shapely import affinity
 
 from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.cli.synth import number_or_range
-from mlsbrn_geo.evaluate import FootprintEvaluator
+from mlsbrn_geo.evaluate import ErrorBudget, FootprintEvaluator
 from mlsbrn_geo.geometry import ANGLE_MODES, ViewGeometry
 from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
@@ -78,6 +80,7 @@ def main(argv=None) -> int:
     rng = np.random.default_rng(args.first_seed)
     overall = FootprintEvaluator(min_area=500 * args.gsd**2)
     per_style = {s: FootprintEvaluator(min_area=500 * args.gsd**2) for s in styles}
+    budget = {s: ErrorBudget(min_area=500 * args.gsd**2) for s in ["overall", *styles]}
     t0 = time.perf_counter()
     used_source = args.footprint_source  # the run record's, once a scene has run
     with tempfile.TemporaryDirectory() as tmp:
@@ -119,6 +122,12 @@ def main(argv=None) -> int:
                 gt_view=scene.view,
             )
             overall.add_image(**kw)
+            roofs = res.roofs.to_crs(scene.crs) if res.roofs.crs != scene.crs else res.roofs
+            roofs_px = [affinity.affine_transform(g, to_px) for g in roofs.geometry]
+            for key in ("overall", style):
+                budget[key].add_image(
+                    roofs_px, pred_px, [t.roof for t in truth], kw["gt_polys"], kw["gt_offsets"]
+                )
             per_style[style].add_image(**kw)
             s = per_style[style].summary()
             pv = kw["pred_view"]
@@ -142,6 +151,8 @@ def main(argv=None) -> int:
         "seconds": round(time.perf_counter() - t0, 1),
         "overall": overall.summary(),
         "per_style": {k: v.summary() for k, v in per_style.items()},
+        # recall at IoU 0.5 per true building: roofs, footprints with the true offsets, footprints
+        "error_budget": {k: v.summary() for k, v in budget.items()},
     }
     text = json.dumps(out, indent=2)
     print(text)

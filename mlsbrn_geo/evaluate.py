@@ -22,6 +22,7 @@ from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import shapely
+import shapely.affinity
 from shapely.geometry.base import BaseGeometry
 from shapely.strtree import STRtree
 
@@ -200,6 +201,70 @@ class FootprintEvaluator:
             "iou_threshold": self.iou_threshold,
             "min_area": self.min_area,
             "score_threshold": self.score_threshold,
+        }
+
+
+@dataclass
+class ErrorBudget:
+    """Where footprint recall is lost, per true building (footprint area >= ``min_area``) at IoU
+    ``iou_threshold``:
+
+    * ``roof``: some predicted roof overlaps its true roof (detection and roof mask are right);
+    * ``footprint``: some predicted footprint overlaps its true footprint (what strict recall counts, before
+      the one-to-one matching);
+    * ``oracle_offset``: the predicted roof that best overlaps its true roof, moved back by the building's
+      *true* offset, overlaps the true footprint: the recall the model would reach with perfect offsets.
+
+    ``oracle_offset - footprint`` is the recall lost to the offsets, ``1 - oracle_offset`` the recall lost
+    to detection and roof masks. Coordinates and offsets in pixels (offset = roof - footprint).
+    """
+
+    iou_threshold: float = 0.5
+    min_area: float = 500.0
+    n: int = 0
+    roof: int = 0
+    footprint: int = 0
+    oracle_offset: int = 0
+
+    def add_image(
+        self,
+        pred_roofs: Sequence[BaseGeometry],
+        pred_footprints: Sequence[BaseGeometry],
+        gt_roofs: Sequence[BaseGeometry],
+        gt_footprints: Sequence[BaseGeometry],
+        gt_offsets: Sequence[Sequence[float]],
+    ) -> None:
+        if len(pred_roofs) != len(pred_footprints) or not (
+            len(gt_roofs) == len(gt_footprints) == len(gt_offsets)
+        ):
+            raise ValueError("roofs and footprints must come in pairs, one offset per true building")
+        g_foot, g_roof = _clean(gt_footprints), _clean(gt_roofs)
+        keep = np.flatnonzero(shapely.area(g_foot) >= self.min_area) if len(g_foot) else np.zeros(0, int)
+        self.n += len(keep)
+        if not len(keep) or not len(pred_roofs):
+            return
+        p_roof, p_foot = _clean(pred_roofs), _clean(pred_footprints)
+        iou_r = iou_matrix(p_roof, g_roof[keep])
+        iou_f = iou_matrix(p_foot, g_foot[keep])
+        self.roof += int((iou_r.max(0) >= self.iou_threshold).sum())
+        self.footprint += int((iou_f.max(0) >= self.iou_threshold).sum())
+        best = iou_r.argmax(0)
+        off = np.asarray(gt_offsets, float).reshape(-1, 2)[keep]
+        moved = [shapely.affinity.translate(p_roof[b], -dx, -dy) for b, (dx, dy) in zip(best, off)]
+        inter = shapely.area(shapely.intersection(moved, g_foot[keep]))
+        union = shapely.area(moved) + shapely.area(g_foot[keep]) - inter
+        with np.errstate(divide="ignore", invalid="ignore"):
+            iou_o = np.where(union > 0, inter / union, 0.0)
+        self.oracle_offset += int(((iou_o >= self.iou_threshold) & (iou_r.max(0) > 0)).sum())
+
+    def summary(self) -> Dict[str, float]:
+        """Recalls (0-1) of the three criteria and the number of true buildings counted."""
+        n = max(self.n, 1)
+        return {
+            "roof_recall": self.roof / n,
+            "oracle_offset_recall": self.oracle_offset / n,
+            "footprint_recall": self.footprint / n,
+            "n_true": self.n,
         }
 
 

@@ -115,3 +115,33 @@ def test_offset_angle_error_wraps_at_360():
     assert s["offset_angle_mae_deg"] == pytest.approx(6.0)  # (2 + 10) / 2, not (358 + 10) / 2
     expected_tan = abs(math.tan(math.radians(30)) - math.tan(math.radians(20))) / 2
     assert s["off_nadir_error_tan"] == pytest.approx(expected_tan)
+
+
+def test_error_budget_splits_recall_into_roofs_offsets_and_footprints():
+    from mlsbrn_geo.evaluate import ErrorBudget
+
+    def square(x, y, s=40.0):
+        return box(x, y, x + s, y + s)
+
+    # three true buildings (footprint = roof moved back by the offset); the third is too small to count
+    offsets = [(10.0, -20.0), (0.0, 30.0), (1.0, 1.0)]
+    gt_roofs = [square(100, 100), square(300, 100), square(500, 500, 5)]
+    gt_feet = [translate(r, -dx, -dy) for r, (dx, dy) in zip(gt_roofs, offsets)]
+    # building 0: roof right, offset far too short (footprint IoU < 0.5); building 1: roof right, offset
+    # right; and a false roof nowhere near a building
+    pred_roofs = [square(101, 100), square(300, 101), square(800, 800)]
+    pred_feet = [
+        translate(pred_roofs[0], -2.0, 4.0),
+        translate(pred_roofs[1], 0.0, -30.0),
+        square(800, 800),
+    ]
+    eb = ErrorBudget(min_area=100.0)
+    eb.add_image(pred_roofs, pred_feet, gt_roofs, gt_feet, offsets)
+    s = eb.summary()
+    assert s["n_true"] == 2
+    assert s["roof_recall"] == 1.0 and s["oracle_offset_recall"] == 1.0 and s["footprint_recall"] == 0.5
+    # an image with nothing predicted loses everything; a mismatched call is refused
+    eb.add_image([], [], [square(0, 0)], [square(0, 0)], [(0.0, 0.0)])
+    assert eb.summary()["n_true"] == 3 and eb.summary()["roof_recall"] == 2 / 3
+    with pytest.raises(ValueError, match="pairs"):
+        eb.add_image(pred_roofs, pred_feet[:1], gt_roofs, gt_feet, offsets)
