@@ -1,19 +1,20 @@
-# Stage 4 of the shipped default model (scripts/train_default.sh): the detector on whole scenes.
-# Stages 1-2 train on 256 px tiles of the 50/25/25 mix, where a large or tall building is often cut by
-# the tile edge and, in its X^N images, labelled with a pseudo box around its footprint only; on held-out
-# 512 px scenes the RPN then proposed no box at IoU 0.5 for 31-51 % of the mid-rise, high-rise and mixed
-# buildings of 500 px and more, and high-rise scenes were never in training. Here the RPN, the box head,
-# the roof mask head and the height head train on 512 px scenes rendered on the fly with exact building
-# boxes (X^OH), all four city styles, off-nadir 5-40 deg. The backbone stays frozen, so the offset, ROFE
-# and PBC heads keep their inputs; the offset field is not touched (its loss is not asked for, and a
-# stage without the field loss skips the field and its encoder).
+# A fourth stage for the default model, measured and NOT part of the recipe (docs/model-card.md, "Training
+# runs"): the detector on whole scenes. Stages 1-2 train on 256 px tiles of the 50/25/25 mix, where a
+# large or tall building is often cut by the tile edge and, in its X^N images, labelled with a pseudo box
+# around its footprint only; on held-out 512 px scenes the RPN proposed no box at IoU 0.5 for 31-51 % of
+# the mid-rise, high-rise and mixed buildings of 500 px and more, and high-rise scenes were never in
+# training. Here the detector (trunk, RPN, RoI heads and the off-nadir head) trains from stage 3 on
+# 512 px scenes rendered on the fly with exact building boxes (X^OH), all four city styles, off-nadir
+# 5-40 deg. The offset field and its encoder are not touched: the field loss is not asked for, and a
+# stage without it skips the field. Result on CPU (1400 steps, 58 min): high-rise heights and offsets
+# better, low-rise heights and the recall worse; the box losses stayed flat.
 name: mlsbrn-default
 seed: 11
 log_every: 20
 ckpt_every: 100
 init_from: runs/default_field/last.pt
-train_only: [rpn., roi_heads.box_head., roi_heads.box_predictor., roi_heads.roof_head., roi_heads.height_head.]
-loss_terms: [rpn_objectness, rpn_box, box_cls, box_reg, roof_mask, height]
+train_only: [backbone., rpn., roi_heads., nadir_head.]
+loss_terms: [rpn_objectness, rpn_box, box_cls, box_reg, roof_mask, offset, rofe, height, off_nadir]
 model:
   backbone: resnet18
   fpn_channels: 64
@@ -54,9 +55,9 @@ data:
   augment:
     scale_jitter: [0.85, 1.2]
 schedule:
-  steps: 5000
+  steps: 1400
   batch_size: 2
-  lr: 0.004
+  lr: 0.002
   warmup_iters: 50
   grad_clip: 35.0
   milestones: [0.7, 0.9]
