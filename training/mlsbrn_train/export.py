@@ -24,7 +24,7 @@ from mlsbrn_geo.errors import OutputError
 from mlsbrn_geo.io_atomic import atomic_path, check_writable
 
 from . import __version__
-from .config import inference_values
+from .config import InferenceValue, inference_values
 from .model import MLSBRN
 from .model.mlsbrn import count_parameters
 
@@ -263,7 +263,7 @@ def export_onnx(
     fp16_weights: bool = False,
     tile_size: Optional[int] = None,
     max_building_px: Optional[int] = None,
-    inference: Optional[Dict[str, bool]] = None,
+    inference: Optional[Dict[str, InferenceValue]] = None,
     footprint_source: str = "rofe",
     int8_conv_weights: bool = False,
 ) -> ModelMetadata:

@@ -22,7 +22,7 @@ from torch.utils.data import DataLoader
 from mlsbrn_geo.errors import InputError
 from mlsbrn_geo.io_atomic import atomic_path
 
-from .config import TrainConfig, apply_inference_options, config_from_dict
+from .config import InferenceValue, TrainConfig, apply_inference_options, config_from_dict
 from .data.stream import EpochPermutation, TrainStream
 from .data.targets import collate
 from .model import MLSBRN, build_model
@@ -143,7 +143,9 @@ def read_checkpoint(path, device: str = "cpu", prefix: str = "", hint: str = "")
     return st
 
 
-def load_model(ckpt_path, device: str = "cpu", inference: Optional[Mapping[str, bool]] = None) -> MLSBRN:
+def load_model(
+    ckpt_path, device: str = "cpu", inference: Optional[Mapping[str, InferenceValue]] = None
+) -> MLSBRN:
     """Model (eval mode) and its config from a checkpoint written by :func:`train`; ``inference`` overrides
     inference-only model keys (:data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
     st = read_checkpoint(ckpt_path, device)
