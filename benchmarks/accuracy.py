@@ -33,6 +33,15 @@ from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
 FIRST_SEED = 900_000  # the held-out test split; a validation split for choosing settings: --first-seed 800000
 
 
+def _in_pixels(frame, scene):
+    """``frame`` (a GeoDataFrame) in the scene's CRS, and its geometries in the scene's pixel grid."""
+    if frame.crs != scene.crs:
+        frame = frame.to_crs(scene.crs)
+    inv = ~scene.transform
+    to_px = (inv.a, inv.b, inv.d, inv.e, inv.xoff, inv.yoff)
+    return frame, [affinity.affine_transform(g, to_px) for g in frame.geometry]
+
+
 def _predicted_view(res) -> ViewGeometry:
     """The model's image angles (what the angle metrics measure), even when metadata angles were used."""
     d = res.run.get("view_predicted")
@@ -106,10 +115,7 @@ def main(argv=None) -> int:
             )
             used_source = res.run["parameters"]["footprint_source"]
             truth = scene.buildings
-            b = res.buildings.to_crs(scene.crs) if res.buildings.crs != scene.crs else res.buildings
-            inv = ~scene.transform
-            to_px = (inv.a, inv.b, inv.d, inv.e, inv.xoff, inv.yoff)
-            pred_px = [affinity.affine_transform(g, to_px) for g in b.geometry]
+            b, pred_px = _in_pixels(res.buildings, scene)
             kw = dict(
                 pred_polys=pred_px,
                 pred_scores=b["score"].to_numpy(float),
@@ -122,8 +128,7 @@ def main(argv=None) -> int:
                 gt_view=scene.view,
             )
             overall.add_image(**kw)
-            roofs = res.roofs.to_crs(scene.crs) if res.roofs.crs != scene.crs else res.roofs
-            roofs_px = [affinity.affine_transform(g, to_px) for g in roofs.geometry]
+            _, roofs_px = _in_pixels(res.roofs, scene)
             for key in ("overall", style):
                 budget[key].add_image(
                     roofs_px, pred_px, [t.roof for t in truth], kw["gt_polys"], kw["gt_offsets"]

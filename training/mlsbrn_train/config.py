@@ -106,8 +106,8 @@ class ModelConfig:
     # lean the same way (eq. 1), so only the length is left to each building.
     offset_project: bool = False
     # Inference: per-building field offsets (``offset_field_rois``) multiplied by this gain. The field's
-    # regression comes out short after a CPU-sized schedule (about 0.6-0.7 of the true length at every
-    # length, measured on roof cells), so the shipped export sets a gain chosen on the validation split.
+    # regression comes out short after a CPU-sized schedule (about 0.6 of the true length on roof cells),
+    # but on the default model a gain above 1 lowered the strict F1 (docs/model-card.md), so it keeps 1.
     offset_field_gain: float = 1.0
     pbc_nadir_convs: int = 6  # paper 8
     mask_size: int = 28

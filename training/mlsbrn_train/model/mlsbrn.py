@@ -432,7 +432,7 @@ class MLSBRN(nn.Module):
             if targets is None:
                 raise ValueError("training needs targets")
             return self._losses(image_list, features, targets, tan_pred, sincos_pred, field, loss_terms)
-        if field is not None and self.cfg.offset_field_angle:
+        if angle_from_field:
             sincos_pred = H.offset_to_sincos(H.field_image_offset(field))
         direction = None
         if self.cfg.offset_project and sincos_pred is not None:
