@@ -29,6 +29,7 @@ from mlsbrn_geo.evaluate import ErrorBudget, FootprintEvaluator
 from mlsbrn_geo.geometry import ANGLE_MODES, ViewGeometry
 from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
+from mlsbrn_geo.tta import TTA_CHOICES
 
 FIRST_SEED = 900_000  # the held-out test split; a validation split for choosing settings: --first-seed 800000
 
@@ -80,6 +81,13 @@ def main(argv=None) -> int:
     p.add_argument(
         "--score-threshold", type=float, default=None, help="see reconstruct (default: the model's)"
     )
+    p.add_argument(
+        "--tta",
+        type=int,
+        default=None,
+        choices=TTA_CHOICES,
+        help="test-time tile copies, see reconstruct (default: the model's)",
+    )
     p.add_argument("--json", default=None, help="also write the result here")
     args = p.parse_args(argv)
 
@@ -92,6 +100,7 @@ def main(argv=None) -> int:
     budget = {s: ErrorBudget(min_area=500 * args.gsd**2) for s in ["overall", *styles]}
     t0 = time.perf_counter()
     used_source = args.footprint_source  # the run record's, once a scene has run
+    used_tta = args.tta
     with tempfile.TemporaryDirectory() as tmp:
         for i in range(args.scenes):
             style = styles[i % len(styles)]
@@ -112,8 +121,10 @@ def main(argv=None) -> int:
                 angle_mode=args.angle_mode,
                 footprint_source=args.footprint_source,
                 score_threshold=args.score_threshold,
+                tta=args.tta,
             )
             used_source = res.run["parameters"]["footprint_source"]
+            used_tta = res.run["parameters"]["tta"]
             truth = scene.buildings
             b, pred_px = _in_pixels(res.buildings, scene)
             kw = dict(
@@ -153,6 +164,7 @@ def main(argv=None) -> int:
         "regularise": args.regularise,
         "footprint_source": used_source if args.footprint_source else f"{used_source} (the model's)",
         "angle_mode": args.angle_mode,
+        "tta": used_tta if args.tta else f"{used_tta} (the model's)",
         "seconds": round(time.perf_counter() - t0, 1),
         "overall": overall.summary(),
         "per_style": {k: v.summary() for k, v in per_style.items()},

@@ -42,6 +42,7 @@ from .tiling import (
     required_overlap,
     run_tile,
 )
+from .tta import TTA_CHOICES, with_tta
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -187,6 +188,7 @@ def reconstruct(
     providers: Optional[Sequence[str]] = None,
     threads: Optional[int] = None,
     tile_overlap_px: Optional[int] = None,
+    tta: Optional[int] = None,
     progress: Optional[ProgressCallback] = None,
     cancel: Optional[CancelToken] = None,
 ) -> ReconstructionResult:
@@ -209,6 +211,9 @@ def reconstruct(
         out_crs: output CRS (default: the image's). dem: DEM raster for CityJSON base elevations.
         providers, threads: onnxruntime execution providers and thread count.
         tile_overlap_px: tile overlap in model pixels (default: the model's ``max_building_px``).
+        tta: test-time augmentation, the number of mirrored/turned copies of each tile the model runs on
+            and whose answers are fused (1 = off, 2, 4, 8; that many model runs per tile; see
+            :mod:`mlsbrn_geo.tta`); ``None``: the model's ``tta`` (the embedded default model names 4).
         progress, cancel: per-tile progress callback and cancellation token.
     """
     t_start = time.perf_counter()
@@ -224,6 +229,8 @@ def reconstruct(
         raise InputError("tolerance_m and min_area_m2 must be >= 0")
     if score_threshold is not None and not 0.0 <= score_threshold <= 1.0:
         raise InputError(f"score_threshold={score_threshold}: give a value in [0, 1]")
+    if tta is not None and tta not in TTA_CHOICES:
+        raise InputError(f"tta={tta!r}: choose one of {', '.join(map(str, TTA_CHOICES))} (1 = off)")
     if hasattr(image, "name") and hasattr(image, "read") and not isinstance(image, RasterSource):
         image = image.name  # an open rasterio dataset: reopen it by name (windows, masks, tags)
     # the image first: a missing or bad image is reported before anything about the model
@@ -251,6 +258,7 @@ def reconstruct(
                     pixel_coords=pixel_coords,
                     out_crs=str(out_crs) if out_crs is not None else None,
                     tile_overlap_px=tile_overlap_px,
+                    tta=tta,
                     threads=threads,
                     providers=list(providers or []),
                 ),
@@ -327,12 +335,13 @@ def _run(
             "angle_mode='metadata' but the image has no usable view metadata (IMD, DIMAP, tags or "
             "IMAGE.view.json sidecar); pass off_nadir_deg and sensor_azimuth_deg (CLI: --off-nadir, --azimuth)"
         )
+    runner, tta = with_tta(predictor, params["tta"], post.score_threshold)
     results: list[TileBuildings] = []
     total = len(plan)
     report(progress, 0, total, "tiles")
     for job in plan:
         check(cancel)
-        res = run_tile(source, predictor, job, post)
+        res = run_tile(source, runner, job, post)
         t0 = time.perf_counter()
         # to the work CRS and regularised now: only final polygons are held for the whole image
         finalise_tile(res, source, float(meta.gsd_m), opts)
@@ -434,6 +443,7 @@ def _run(
             **params,
             "score_threshold": post.score_threshold,
             "footprint_source": post.footprint_source,
+            "tta": tta,
         },
         "timings": timings,
     }

@@ -82,6 +82,8 @@ class Normalisation:
 
 #: Footprint sources a model may name as its best (``roof_height`` needs the image's view, not the model's).
 MODEL_FOOTPRINT_SOURCES = ("rofe", "roof_offset")
+#: Numbers of test-time copies of a tile (:mod:`mlsbrn_geo.tta`).
+MODEL_TTA_CHOICES = (1, 2, 4, 8)
 
 
 @dataclass
@@ -105,6 +107,8 @@ class ModelMetadata:
         architecture: free-form summary (backbone, FPN width, head sizes).
         footprint_source: the footprint source the model scores best with (``rofe`` or ``roof_offset``,
             measured by whoever exported it); the core uses it when the caller names none.
+        tta: how many mirrored/turned copies of each tile the core runs and fuses by default (1, 2, 4 or
+            8; :mod:`mlsbrn_geo.tta`), as measured by whoever exported it; 1 for models that name none.
     """
 
     model_name: str
@@ -122,6 +126,7 @@ class ModelMetadata:
     training: Dict[str, Any] = field(default_factory=dict)
     architecture: Dict[str, Any] = field(default_factory=dict)
     footprint_source: str = "rofe"
+    tta: int = 1
     schema_version: int = SCHEMA_VERSION
 
     # ---------------------------------------------------------------------------------------------
@@ -196,6 +201,8 @@ class ModelMetadata:
             problems.append(
                 f"footprint_source {self.footprint_source!r} (a model can name {', '.join(MODEL_FOOTPRINT_SOURCES)})"
             )
+        if self.tta not in MODEL_TTA_CHOICES:
+            problems.append(f"tta {self.tta!r} (choose one of {', '.join(map(str, MODEL_TTA_CHOICES))})")
         if problems:
             raise ModelContractError(f"{source}: invalid mlsbrn metadata: " + "; ".join(problems))
 

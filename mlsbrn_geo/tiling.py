@@ -444,16 +444,20 @@ def run_job(
     params: Optional[Dict[str, Any]] = None,
     bands: Optional[Sequence[int]] = None,
     pixel_coords: bool = False,
+    tta: Optional[int] = None,
 ) -> Dict[str, Any]:
     """A tile job from plain data (paths + dicts) to plain data, for a worker on another machine.
 
     The worker opens the image and the model itself; the scene-wide stretch is recomputed identically
-    from the same decimated read, so results equal those of an in-process run.
+    from the same decimated read, so results equal those of an in-process run. ``tta``: test-time copies
+    (:mod:`mlsbrn_geo.tta`; ``None``: the model's).
     """
     from .model import OnnxModel
     from .raster import RasterSource
+    from .tta import with_tta
 
-    predictor = OnnxModel(model)
+    post = PostParams(**(params or {}))
+    predictor, _ = with_tta(OnnxModel(model), tta, post.score_threshold)
     with RasterSource(image, bands=bands, pixel_coords=pixel_coords) as src:
-        res = run_tile(src, predictor, TileJob.from_dict(job), PostParams(**(params or {})))
+        res = run_tile(src, predictor, TileJob.from_dict(job), post)
     return res.to_dict()

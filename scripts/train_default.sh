@@ -40,7 +40,7 @@ stage "$CONFIGS/default_field.yaml" runs/default_field   # init_from: runs/defau
 R=runs/default_field
 # int8 conv kernels, float16 other weights (computed in float32): 27 MB instead of 50 MB with float16 only
 $PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --int8-conv-weights --overwrite \
-  --model-version "${VERSION:-0.4.0}" --tile-size 512 --max-building-px 160 \
+  --model-version "${VERSION:-0.4.1}" --tile-size 512 --max-building-px 160 --tta 4 \
   --inference offset_field_rois=true --inference offset_project=true --footprint-source roof_offset
 $PY/mlsbrn-train evaluate $R/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
   --n 16 --json $R/eval.json --overwrite

@@ -14,6 +14,7 @@ from ..io_atomic import check_writable
 from ..progress import TqdmProgress
 from ..regularise import METHODS
 from ..tiling import FOOTPRINT_SOURCES
+from ..tta import TTA_CHOICES
 
 
 def _bands(text: Optional[str]) -> Optional[List[int]]:
@@ -72,6 +73,14 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--overlap", type=int, metavar="PX", help="tile overlap in model pixels (default: model's)"
     )
+    p.add_argument(
+        "--tta",
+        type=int,
+        choices=TTA_CHOICES,
+        metavar="N",
+        help="test-time augmentation: run the model on N mirrored/turned copies of each tile and fuse them "
+        "(1 = off, 2, 4, 8; N model runs per tile); default: the model's (mlsbrn info: tta)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -103,6 +112,7 @@ def run(args: argparse.Namespace) -> int:
             providers=args.providers.split(",") if args.providers else None,
             threads=args.threads,
             tile_overlap_px=args.overlap,
+            tta=args.tta,
             progress=bar,
         )
     written: List[Path] = []

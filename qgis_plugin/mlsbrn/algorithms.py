@@ -52,6 +52,13 @@ ANGLE_MODE_OPTIONS: List[Tuple[str, str]] = [
     ("Predicted from the image", "predicted"),
     ("Image metadata / overrides", "metadata"),
 ]
+TTA_OPTIONS: List[Tuple[str, Optional[int]]] = [
+    ("The model's choice", None),
+    ("Off: 1 run per tile (fastest)", 1),
+    ("2 copies: the tile and its half turn", 2),
+    ("4 copies: + both mirrors", 4),
+    ("8 copies: every mirror and quarter turn", 8),
+]
 
 
 def _tr(text: str) -> str:
@@ -133,6 +140,7 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
     MIN_AREA = "MIN_AREA"
     FOOTPRINT_SOURCE = "FOOTPRINT_SOURCE"
     ANGLE_MODE = "ANGLE_MODE"
+    TTA = "TTA"
     OFF_NADIR = "OFF_NADIR"
     SENSOR_AZIMUTH = "SENSOR_AZIMUTH"
     DEM = "DEM"
@@ -155,6 +163,8 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
             "Model: an ONNX file following the mlsbrn-geo contract; empty = the embedded default model.\n"
             "Score threshold: empty = the model's own threshold.\n"
             "Regularisation tolerance and minimum area are in metres / square metres.\n"
+            "Test-time augmentation: the model runs on mirrored/turned copies of each tile and their "
+            "answers are averaged (steadier, that many times slower).\n"
             "Angle mode: where the off-nadir angle and the offset direction come from. Off-nadir angle "
             "(degrees from vertical) and sensor azimuth (degrees clockwise from north) override the "
             "image metadata.\n"
@@ -223,6 +233,14 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
                 self.ANGLE_MODE,
                 _tr("View angles"),
                 options=[label for label, _ in ANGLE_MODE_OPTIONS],
+                defaultValue=0,
+            )
+        )
+        self.addParameter(
+            QgsProcessingParameterEnum(
+                self.TTA,
+                _tr("Test-time augmentation"),
+                options=[label for label, _ in TTA_OPTIONS],
                 defaultValue=0,
             )
         )
@@ -297,6 +315,7 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
                 "angle_mode": ANGLE_MODE_OPTIONS[self.parameterAsEnum(parameters, self.ANGLE_MODE, context)][
                     1
                 ],
+                "tta": TTA_OPTIONS[self.parameterAsEnum(parameters, self.TTA, context)][1],
                 "off_nadir_deg": self._optional_number(parameters, self.OFF_NADIR, context),
                 "sensor_azimuth_deg": self._optional_number(parameters, self.SENSOR_AZIMUTH, context),
                 "dem": _gdal_file(dem_layer, "DEM") if dem_layer is not None else None,

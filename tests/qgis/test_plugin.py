@@ -31,7 +31,7 @@ def test_reconstruct_parameters_cover_the_issue(plugin):
     names = {p.name(): p for p in alg.parameterDefinitions()}
     for name in (
         "INPUT", "MODEL", "SCORE_THRESHOLD", "REGULARISE", "TOLERANCE", "MIN_AREA", "FOOTPRINT_SOURCE",
-        "ANGLE_MODE", "OFF_NADIR", "SENSOR_AZIMUTH", "DEM", "OUTPUT", "CITYJSON",
+        "ANGLE_MODE", "TTA", "OFF_NADIR", "SENSOR_AZIMUTH", "DEM", "OUTPUT", "CITYJSON",
     ):  # fmt: skip
         assert name in names, name
     assert names["INPUT"].type() == "raster"
@@ -39,6 +39,7 @@ def test_reconstruct_parameters_cover_the_issue(plugin):
     assert names["MODEL"].flags() & names["MODEL"].FlagOptional
     assert names["OUTPUT"].type() == "vectorDestination"
     assert len(names["REGULARISE"].options()) == 4
+    assert len(names["TTA"].options()) == 5 and names["TTA"].defaultValue() == 0  # the model's choice
     assert {o.name() for o in alg.outputDefinitions()} >= {"OUTPUT", "CITYJSON", "N_BUILDINGS"}
 
     evaluate = QgsApplication.processingRegistry().algorithmById("mlsbrn:evaluate")

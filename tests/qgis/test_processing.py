@@ -126,6 +126,7 @@ def test_parameters_reach_the_core(plugin, scene, tmp_path):
         "predicted",
     )
     assert (params["tolerance_m"], params["min_area_m2"]) == (1.0, 10.0)  # the defaults
+    assert params["tta"] == 1  # the oracle model names none: off
 
     out2 = tmp_path / "view.gpkg"
     _run(
@@ -133,10 +134,11 @@ def test_parameters_reach_the_core(plugin, scene, tmp_path):
         {
             "INPUT": str(scene.image), "MODEL": str(scene.model), "OUTPUT": str(out2),
             "ANGLE_MODE": 2, "OFF_NADIR": 25.0, "SENSOR_AZIMUTH": 135.0, "TOLERANCE": 2.5, "MIN_AREA": 4.0,
-            "FOOTPRINT_SOURCE": 3,
+            "FOOTPRINT_SOURCE": 3, "TTA": 2,
         },
     )  # fmt: skip
     record = read_run_record(out2)
+    assert record["parameters"]["tta"] == 2
     assert record["parameters"]["footprint_source"] == "roof_height"
     assert record["angle_source"] == "metadata"
     assert record["view_used"]["off_nadir_deg"] == pytest.approx(25.0)

@@ -12,7 +12,7 @@ from pathlib import Path
 from typing import List, Optional
 
 from mlsbrn_geo.cli import run_command
-from mlsbrn_geo.contract import MODEL_FOOTPRINT_SOURCES
+from mlsbrn_geo.contract import MODEL_FOOTPRINT_SOURCES, MODEL_TTA_CHOICES
 from mlsbrn_geo.errors import InputError
 
 from .config import parse_inference_options
@@ -84,6 +84,7 @@ def _cmd_export(args) -> int:
         inference=parse_inference_options(args.inference),
         footprint_source=args.footprint_source,
         int8_conv_weights=args.int8_conv_weights,
+        tta=args.tta,
     )
     print(
         f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
@@ -195,6 +196,14 @@ def build_parser() -> argparse.ArgumentParser:
         default="rofe",
         help="the footprint source the core uses with this model when the user names none (measure both "
         "with benchmarks/accuracy.py --footprint-source)",
+    )
+    x.add_argument(
+        "--tta",
+        type=int,
+        choices=MODEL_TTA_CHOICES,
+        default=1,
+        help="test-time tile copies the core runs and fuses with this model when the user names none "
+        "(1 = off; measure with benchmarks/accuracy.py --tta)",
     )
     x.set_defaults(func=_cmd_export)
 

@@ -51,10 +51,12 @@ def metadata_for(
     tile_size: Optional[int] = None,
     max_building_px: Optional[int] = None,
     footprint_source: str = "rofe",
+    tta: int = 1,
 ) -> ModelMetadata:
     """The contract metadata of ``model``; ``tile_size`` (input side, px) defaults to the training tile,
     ``max_building_px`` (largest building box + offset the core must keep whole, px) to half of it;
-    ``footprint_source`` is the source the core uses when the user names none."""
+    ``footprint_source`` is the source and ``tta`` the number of test-time tile copies the core uses
+    when the user names none."""
     m = cfg.model
     d = cfg.data
     tile = int(tile_size or d.tile_size)
@@ -68,6 +70,7 @@ def metadata_for(
         mask_size=m.mask_size,
         max_building_px=int(max_building_px or tile // 2),
         footprint_source=footprint_source,
+        tta=int(tta),
         modules=m.modules(),
         normalisation=Normalisation(
             mean=model.pixel_mean.flatten().tolist(), std=model.pixel_std.flatten().tolist(), in_graph=True
@@ -193,6 +196,7 @@ def export_model(
     max_building_px: Optional[int] = None,
     footprint_source: str = "rofe",
     int8_conv_weights: bool = False,
+    tta: int = 1,
 ):
     """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`.
 
@@ -202,7 +206,8 @@ def export_model(
     ``tile_size`` is the exported input side in pixels (default: the training tile). The network is fully
     convolutional, so a larger inference tile than the training tile is fine and means fewer overlapping
     tiles per scene; ``max_building_px`` sets the tile overlap the core uses (default: half the tile);
-    ``footprint_source`` (``rofe`` or ``roof_offset``) is the source the core uses when the user names none.
+    ``footprint_source`` (``rofe`` or ``roof_offset``) is the source the core uses when the user names none,
+    ``tta`` the number of test-time tile copies (:mod:`mlsbrn_geo.tta`; 1, 2, 4 or 8).
     """
     import onnx
 
@@ -232,7 +237,7 @@ def export_model(
                 dynamic_axes={n: {0: "K"} for n in OUTPUT_NAMES[:6]},
             )
     proto = onnx.load_from_string(buf.getvalue())
-    meta = metadata_for(model, cfg, model_version, step, tile, max_building_px, footprint_source)
+    meta = metadata_for(model, cfg, model_version, step, tile, max_building_px, footprint_source, tta)
     if int8_conv_weights:
         store_conv_weights_int8(proto)
         store_weights_fp16(proto)
@@ -266,6 +271,7 @@ def export_onnx(
     inference: Optional[Dict[str, InferenceValue]] = None,
     footprint_source: str = "rofe",
     int8_conv_weights: bool = False,
+    tta: int = 1,
 ) -> ModelMetadata:
     """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`;
     ``inference`` overrides inference-only model keys, see :data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
@@ -284,6 +290,7 @@ def export_onnx(
         max_building_px=max_building_px,
         footprint_source=footprint_source,
         int8_conv_weights=int8_conv_weights,
+        tta=tta,
     )
 
 
