@@ -11,6 +11,7 @@ import numpy as np
 from ..errors import InputError
 from ..io_atomic import atomic_path, check_writable
 from ..progress import TqdmProgress
+from ..tta import TTA_CHOICES
 
 
 def add_parser(subparsers) -> None:
@@ -23,6 +24,13 @@ def add_parser(subparsers) -> None:
     )
     p.add_argument("--model", metavar="M.onnx", help="model (default: the embedded default model)")
     p.add_argument("--overwrite", action="store_true", help="replace existing outputs")
+    p.add_argument(
+        "--tta",
+        type=int,
+        choices=TTA_CHOICES,
+        metavar="N",
+        help="test-time copies of each tile (1 = off, 2, 4, 8; default: the model's), as for reconstruct",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -103,13 +111,13 @@ def run(args: argparse.Namespace) -> int:
     for p in (gpkg, cj, png):
         check_writable(p, args.overwrite)
     with TqdmProgress("tiles", unit="tile", disable=bool(args.quiet)) as bar:
-        res = reconstruct(image, model, progress=bar)
+        res = reconstruct(image, model, tta=args.tta, progress=bar)
     res.to_gpkg(gpkg, overwrite=args.overwrite)
     rep = res.to_cityjson(cj, overwrite=args.overwrite)
     write_preview(image, res, png, overwrite=args.overwrite)
     print(
         f"{len(res.buildings)} buildings from {image.name} with {res.run['model_name']} "
-        f"{res.run['model_version']} -> {gpkg}, {cj}, {png}"
+        f"{res.run['model_version']} (tta {res.run['parameters']['tta']}) -> {gpkg}, {cj}, {png}"
     )
     print(f"CityJSON checks: {rep}")
     truth = image.with_name("truth.gpkg")

@@ -131,13 +131,19 @@ def test_demo_runs_or_says_no_default_model(tmp_path, capsys):
         assert code == 0, err
         for f in ("buildings.gpkg", "buildings.city.json", "preview.png"):
             assert (tmp_path / "demo" / f).is_file()
+        from mlsbrn_geo.model import OnnxModel
+
+        assert f"(tta {OnnxModel(DEFAULT_MODEL).metadata.tta})" in out  # the model's default
 
 
 def test_demo_with_explicit_model(files, tmp_path, capsys):
     d, truth, model = files
     code, out, err = run(["demo", "-o", tmp_path / "demo", "--model", model, "--quiet"], capsys)
     assert code == 0, err
-    assert "vs truth: F1" in out
+    assert "vs truth: F1" in out and "(tta 1)" in out  # the fixture model names no tta
+    code, out, err = run(["demo", "-o", tmp_path / "d2", "--model", model, "--tta", "2", "--quiet"], capsys)
+    assert code == 0, err
+    assert "(tta 2)" in out
     png = tmp_path / "demo" / "preview.png"
     with rasterio.open(png) as ds:
         assert ds.width == 768
