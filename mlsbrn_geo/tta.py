@@ -160,8 +160,7 @@ def fuse(
             cand = near[copy_of[near] == k]
             if cand.size:
                 members.append(int(cand[np.argmax(scores[cand])]))
-        used[near] = True  # the group's members, and the overlapping leftovers it suppresses
-        used[i] = True
+        used[near] = True  # the group (i is in ``near``: IoU 1 with itself) and the leftovers it suppresses
         w = scores[members]
         box = (boxes[members] * w[:, None]).sum(0) / w.sum()
         roof = np.zeros((mask_size, mask_size), np.float64)

@@ -2,8 +2,10 @@
 # runs"): stage 3's detector (trunk, RPN, RoI heads, off-nadir head) fine-tuned on a second tile set with
 # all four city styles (high-rise too) and off-nadir 5-40 deg, in the 50/25/25 X^OH / X^H / X^N mix of
 # stage 2; the offset field and its encoder frozen. The tiles:
-#   mlsbrn synth runs/synth256_all --tiles 4000 --size 256 --seed 100000 --style suburb,midrise,highrise,mixed #     --gsd 0.5,0.5 --off-nadir 5,40
-#   mlsbrn-train split runs/synth256_all/annotations.json -o runs/synth256_all/mix_50_25_25.json #     --fractions 0.5 0.25 0.25 --seed 0
+#   mlsbrn synth runs/synth256_all --tiles 4000 --size 256 --seed 100000 --style suburb,midrise,highrise,mixed \
+#     --gsd 0.5,0.5 --off-nadir 5,40
+#   mlsbrn-train split runs/synth256_all/annotations.json -o runs/synth256_all/mix_50_25_25.json \
+#     --fractions 0.5 0.25 0.25 --seed 0
 # Result on CPU (stopped at step 3000 of 4000, 64 min): the box losses stayed flat, and the validation
 # split scored lower than stage 3 in F1 and height.
 name: mlsbrn-default
