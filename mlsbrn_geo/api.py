@@ -36,6 +36,8 @@ from .tiling import (
     FOOTPRINT_SOURCES,
     PostParams,
     TileBuildings,
+    WorkEstimate,
+    count_tiles,
     image_angles,
     merge_tiles,
     plan_tiles,
@@ -86,12 +88,17 @@ class ReconstructionResult:
     def __len__(self) -> int:
         return len(self.buildings)
 
-    def to_gpkg(self, path: PathLike, overwrite: bool = False) -> Path:
-        """GeoPackage with layers ``buildings``, ``roofs`` and the run record table ``mlsbrn_run``."""
+    def to_gpkg(self, path: PathLike, overwrite: bool = False, absolute_paths: bool = False) -> Path:
+        """GeoPackage with layers ``buildings``, ``roofs`` and the run record table ``mlsbrn_run``.
+
+        The record names the image and the model by paths relative to the GeoPackage's folder (GDAL
+        ``/vsi`` paths by their last part), or by absolute paths with ``absolute_paths``.
+        """
         from .export.gpkg import write_gpkg
 
         t0 = time.perf_counter()
-        write_gpkg(self.buildings, self.roofs, path, run=self.run, overwrite=overwrite)
+        run = self.run if absolute_paths else record_relative_to(self.run, Path(path).resolve().parent)
+        write_gpkg(self.buildings, self.roofs, path, run=run, overwrite=overwrite)
         self.run.setdefault("timings", {})["write_gpkg"] = time.perf_counter() - t0
         return Path(path)
 
@@ -129,6 +136,24 @@ class ReconstructionResult:
         write_obj(self.cityjson_document(dem), path, overwrite=overwrite)
 
 
+def record_relative_to(run: Dict[str, Any], folder: Path) -> Dict[str, Any]:
+    """A copy of a run record whose ``image`` and ``model`` paths are relative to ``folder``."""
+    out = dict(run)
+    for key in ("image", "model"):
+        v = out.get(key)
+        if not v:
+            continue
+        v = str(v)
+        if v.startswith("/vsi") or "://" in v:
+            out[key] = v.rstrip("/").rsplit("/", 1)[-1]
+            continue
+        try:
+            out[key] = os.path.relpath(Path(v).resolve(), folder)
+        except ValueError:  # another drive (Windows)
+            out[key] = Path(v).name
+    return out
+
+
 def load_model(
     model: Union[None, PathLike, Predictor],
     providers: Optional[Sequence[str]] = None,
@@ -142,6 +167,121 @@ def load_model(
     return OnnxModel(model, providers=providers, threads=threads)
 
 
+#: The most tiles a run plans without ``max_tiles`` raised (CLI: ``--max-tiles``): about 40 minutes of
+#: the default model (one copy per tile) on a 2-core CPU, a 17000 x 17000 px image at the model's GSD.
+DEFAULT_MAX_TILES = 5000
+
+
+def _number(
+    name: str, value: Any, lo: float = -math.inf, hi: float = math.inf, hi_open: bool = False
+) -> None:
+    """``value`` a finite number in ``[lo, hi]`` (``[lo, hi)`` with ``hi_open``), else :class:`InputError`."""
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
+    ok = (
+        ok
+        and math.isfinite(float(value))
+        and lo <= float(value)
+        and (float(value) < hi if hi_open else float(value) <= hi)
+    )
+    if not ok:
+        bound = f"[{lo:g}, {hi:g}{')' if hi_open else ']'}" if math.isfinite(hi) else f">= {lo:g}"
+        raise InputError(f"{name} = {value!r}: give a finite number {bound}")
+
+
+def check_parameters(
+    *,
+    regularise: str = "right_angles",
+    angle_mode: str = "auto",
+    footprint_source: Optional[str] = None,
+    tolerance_m: float = 1.0,
+    min_area_m2: float = 10.0,
+    score_threshold: Optional[float] = None,
+    tta: Optional[int] = None,
+    off_nadir_deg: Optional[float] = None,
+    sensor_azimuth_deg: Optional[float] = None,
+    threads: Optional[int] = None,
+    tile_overlap_px: Optional[int] = None,
+    max_tiles: Optional[int] = None,
+) -> None:
+    """Check :func:`reconstruct`'s values (before any file is opened); :class:`InputError` names the bad one."""
+    if regularise not in METHODS:
+        raise InputError(f"regularise={regularise!r}: choose one of {', '.join(METHODS)}")
+    if angle_mode not in ANGLE_MODES:
+        raise InputError(f"angle_mode={angle_mode!r}: choose one of {', '.join(ANGLE_MODES)}")
+    if footprint_source is not None and footprint_source not in FOOTPRINT_SOURCES:
+        raise InputError(
+            f"footprint_source={footprint_source!r}: choose one of {', '.join(FOOTPRINT_SOURCES)}"
+        )
+    _number("tolerance_m (CLI: --tolerance)", tolerance_m, 0.0, 1000.0)
+    _number("min_area_m2 (CLI: --min-area)", min_area_m2, 0.0)
+    if score_threshold is not None:
+        _number("score_threshold (CLI: --score-threshold)", score_threshold, 0.0, 1.0)
+    if tta is not None and tta not in TTA_CHOICES:
+        raise InputError(f"tta={tta!r}: choose one of {', '.join(map(str, TTA_CHOICES))} (1 = off)")
+    if off_nadir_deg is not None:
+        _number(
+            "off_nadir_deg (CLI: --off-nadir), the angle at the ground in degrees",
+            off_nadir_deg,
+            0.0,
+            90.0,
+            True,
+        )
+    if sensor_azimuth_deg is not None:
+        _number(
+            "sensor_azimuth_deg (CLI: --azimuth), degrees clockwise from north",
+            sensor_azimuth_deg,
+            -360.0,
+            360.0,
+        )
+    if threads is not None:
+        _number("threads (CLI: --threads)", threads, 1, 1024)
+    if tile_overlap_px is not None:
+        _number("tile_overlap_px (CLI: --overlap)", tile_overlap_px, 0, 1_000_000)
+    if max_tiles is not None:
+        _number("max_tiles (CLI: --max-tiles)", max_tiles, 1)
+
+
+def parse_crs(value: Any, name: str = "crs") -> Any:
+    """A :class:`rasterio.crs.CRS` from a user value (``EPSG:4326``, WKT, PROJ); ``None`` stays ``None``."""
+    if value is None:
+        return None
+    from rasterio.crs import CRS
+    from rasterio.errors import CRSError
+
+    try:
+        crs = CRS.from_user_input(value)
+    except (CRSError, ValueError, TypeError) as exc:
+        raise InputError(
+            f"{name} {str(value)[:60]!r} is not a CRS ({str(exc).splitlines()[0][:80]}); give e.g. EPSG:4326"
+        ) from None
+    return crs
+
+
+def _check_out_crs(source: RasterSource, out_crs: Any) -> None:
+    """The image's corners must map to finite coordinates in ``out_crs`` (inside its area of use)."""
+    if out_crs is None:
+        return
+    if source.crs is None:
+        raise InputError("an output CRS needs a georeferenced image: leave --out-crs out with --pixel-coords")
+    from pyproj import Transformer
+
+    t = source.transform
+    corners = ((0, 0), (source.width, 0), (0, source.height), (source.width, source.height))
+    xs = [t.a * c + t.b * r + t.c for c, r in corners]
+    ys = [t.d * c + t.e * r + t.f for c, r in corners]
+    try:
+        tx = Transformer.from_crs(source.crs.to_wkt(), out_crs.to_wkt(), always_xy=True)
+        ox, oy = tx.transform(xs, ys, errcheck=True)
+        ok = bool(np.all(np.isfinite(ox)) and np.all(np.isfinite(oy)))
+    except Exception:  # pyproj raises ProjError and friends
+        ok = False
+    if not ok:
+        raise InputError(
+            f"the image cannot be expressed in the output CRS {out_crs.to_string()[:60]} (outside its area "
+            "of use); choose another --out-crs"
+        )
+
+
 def _gdal_options(source: RasterSource) -> Dict[str, Any]:
     """Bound GDAL's block cache (default 5 % of RAM) so that memory does not grow with the image.
 
@@ -153,6 +293,21 @@ def _gdal_options(source: RasterSource) -> Dict[str, Any]:
     row = source.width * bh * len(set(source.bands)) * np.dtype(source.dtype).itemsize
     # rasterio passes an integer GDAL_CACHEMAX to GDALSetCacheMax: bytes, not megabytes.
     return {"GDAL_CACHEMAX": int(min(512, max(64, 2 * row / 2**20)) * 2**20)}
+
+
+def estimate_work(source: RasterSource, meta: ModelMetadata, overlap: int, tta: int = 1) -> WorkEstimate:
+    """Tiles, model runs and time a run of ``meta``'s model on ``source`` would take (nothing is read)."""
+    if source.gsd_m is not None:
+        scale = (meta.gsd_m / source.gsd_xy_m[0], meta.gsd_m / source.gsd_xy_m[1])
+    else:
+        scale = (1.0, 1.0)
+    if max(scale) > 64 or min(scale) < 1 / 64:
+        raise InputError(
+            f"image GSD {source.gsd_m:.3g} m is too far from the model's {meta.gsd_m} m "
+            "(more than 64x); resample the image or use a model trained at a closer GSD"
+        )
+    tiles = count_tiles(source.width, source.height, meta.tile_size, overlap, scale)
+    return WorkEstimate(tiles, int(tta), meta.tile_size, scale, source.gsd_m, float(meta.gsd_m))
 
 
 def _angle_to_source_axes(sin_cos: Sequence[float], scale: Sequence[float]) -> float:
@@ -189,6 +344,7 @@ def reconstruct(
     threads: Optional[int] = None,
     tile_overlap_px: Optional[int] = None,
     tta: Optional[int] = None,
+    max_tiles: Optional[int] = DEFAULT_MAX_TILES,
     progress: Optional[ProgressCallback] = None,
     cancel: Optional[CancelToken] = None,
 ) -> ReconstructionResult:
@@ -214,29 +370,35 @@ def reconstruct(
         tta: test-time augmentation, the number of mirrored/turned copies of each tile the model runs on
             and whose answers are fused (1 = off, 2, 4, 8; that many model runs per tile; see
             :mod:`mlsbrn_geo.tta`); ``None``: the model's ``tta`` (the embedded default model names 4).
+        max_tiles: the most tiles a run may plan (:data:`DEFAULT_MAX_TILES`); a bigger plan stops
+            before the first tile with its estimate (:func:`estimate_work`); ``None``: no limit.
         progress, cancel: per-tile progress callback and cancellation token.
+
+    Every value is checked before the first tile: a bad one raises :class:`InputError` naming it.
     """
     t_start = time.perf_counter()
-    if regularise not in METHODS:
-        raise InputError(f"regularise={regularise!r}: choose one of {', '.join(METHODS)}")
-    if angle_mode not in ANGLE_MODES:
-        raise InputError(f"angle_mode={angle_mode!r}: choose one of {', '.join(ANGLE_MODES)}")
-    if footprint_source is not None and footprint_source not in FOOTPRINT_SOURCES:
-        raise InputError(
-            f"footprint_source={footprint_source!r}: choose one of {', '.join(FOOTPRINT_SOURCES)}"
-        )
-    if tolerance_m < 0 or min_area_m2 < 0:
-        raise InputError("tolerance_m and min_area_m2 must be >= 0")
-    if score_threshold is not None and not 0.0 <= score_threshold <= 1.0:
-        raise InputError(f"score_threshold={score_threshold}: give a value in [0, 1]")
-    if tta is not None and tta not in TTA_CHOICES:
-        raise InputError(f"tta={tta!r}: choose one of {', '.join(map(str, TTA_CHOICES))} (1 = off)")
+    check_parameters(
+        regularise=regularise,
+        angle_mode=angle_mode,
+        footprint_source=footprint_source,
+        tolerance_m=tolerance_m,
+        min_area_m2=min_area_m2,
+        score_threshold=score_threshold,
+        tta=tta,
+        off_nadir_deg=off_nadir_deg,
+        sensor_azimuth_deg=sensor_azimuth_deg,
+        threads=threads,
+        tile_overlap_px=tile_overlap_px,
+        max_tiles=max_tiles,
+    )
+    out_crs = parse_crs(out_crs, "out_crs (CLI: --out-crs)")
     if hasattr(image, "name") and hasattr(image, "read") and not isinstance(image, RasterSource):
         image = image.name  # an open rasterio dataset: reopen it by name (windows, masks, tags)
     # the image first: a missing or bad image is reported before anything about the model
     own_source = not isinstance(image, RasterSource)
     source = RasterSource(image, bands=bands, pixel_coords=pixel_coords) if own_source else image
     try:
+        _check_out_crs(source, out_crs)
         predictor = load_model(model, providers, threads)
         meta = predictor.metadata
         with rasterio.Env(**_gdal_options(source)):
@@ -261,6 +423,7 @@ def reconstruct(
                     tta=tta,
                     threads=threads,
                     providers=list(providers or []),
+                    max_tiles=max_tiles,
                 ),
                 out_crs,
                 dem,
@@ -283,16 +446,10 @@ def _run(
     progress: Optional[ProgressCallback],
     cancel: Optional[CancelToken],
 ) -> ReconstructionResult:
-    if source.gsd_m is not None:
-        scale = (meta.gsd_m / source.gsd_xy_m[0], meta.gsd_m / source.gsd_xy_m[1])
-    else:
-        scale = (1.0, 1.0)
-    if max(scale) > 64 or min(scale) < 1 / 64:
-        raise InputError(
-            f"image GSD {source.gsd_m:.3g} m is too far from the model's {meta.gsd_m} m "
-            "(more than 64x); resample the image or use a model trained at a closer GSD"
-        )
     overlap = required_overlap(meta.max_building_px, meta.tile_size, params["tile_overlap_px"])
+    work = estimate_work(source, meta, overlap, params["tta"] or meta.tta)
+    work.check(params["max_tiles"])
+    scale = work.scale
     plan = plan_tiles(source.width, source.height, meta.tile_size, overlap, scale)
     post = PostParams(
         score_threshold=float(
@@ -415,7 +572,7 @@ def _run(
     run = {
         "software": f"mlsbrn-geo {__version__}",
         "created": _dt.datetime.now(_dt.timezone.utc).isoformat(timespec="seconds"),
-        "image": str(source.path),
+        "image": source.name,
         "image_size": [source.width, source.height],
         "image_crs": source.crs.to_string() if source.crs else None,
         "work_crs": source.work_crs.to_string() if source.work_crs else None,

@@ -33,8 +33,10 @@ Pixel values are at the model's ``gsd_m``: the core resamples windows to that GS
 from __future__ import annotations
 
 import json
+import math
+import numbers
 from dataclasses import asdict, dataclass, field
-from typing import Any, Dict, List, Mapping
+from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
 
 SCHEMA_VERSION = 1
 SCHEMA_KEY = "mlsbrn_schema_version"
@@ -145,9 +147,9 @@ class ModelMetadata:
             )
         try:
             version = int(props[SCHEMA_KEY])
-        except ValueError:
+        except (ValueError, TypeError):
             raise ModelContractError(
-                f"{source}: schema version {props[SCHEMA_KEY]!r} is not an integer"
+                f"{source}: schema version {str(props[SCHEMA_KEY])[:20]!r} is not an integer; re-export the model"
             ) from None
         if version != SCHEMA_VERSION:
             raise ModelContractError(
@@ -156,20 +158,25 @@ class ModelMetadata:
             )
         try:
             raw = json.loads(props[METADATA_KEY])
-        except json.JSONDecodeError as exc:
-            raise ModelContractError(f"{source}: '{METADATA_KEY}' is not valid JSON ({exc})") from None
+        except (json.JSONDecodeError, RecursionError) as exc:
+            raise ModelContractError(
+                f"{source}: '{METADATA_KEY}' is not valid JSON ({str(exc)[:80]}); re-export the model"
+            ) from None
         return cls.from_dict(raw, source=source)
 
     @classmethod
     def from_dict(cls, raw: Mapping[str, Any], source: str = "model") -> ModelMetadata:
-        required = {"model_name": str, "model_version": str, "tile_size": int, "gsd_m": (int, float)}
-        for key, typ in required.items():
+        """Build from the parsed JSON after checking every known field's type and bounds (:data:`FIELD_RULES`)."""
+        if not isinstance(raw, Mapping):
+            raise ModelContractError(
+                f"{source}: '{METADATA_KEY}' must be a JSON object, not {type(raw).__name__}; re-export the model"
+            )
+        for key in ("model_name", "model_version", "tile_size", "gsd_m"):
             if key not in raw:
                 raise ModelContractError(f"{source}: metadata lacks required field '{key}'")
-            if not isinstance(raw[key], typ):
-                raise ModelContractError(
-                    f"{source}: metadata field '{key}' has the wrong type ({raw[key]!r})"
-                )
+        problems = metadata_problems(raw)
+        if problems:
+            raise ModelContractError(f"{source}: invalid mlsbrn metadata: " + "; ".join(problems))
         known = {f for f in cls.__dataclass_fields__}
         kwargs = {k: v for k, v in raw.items() if k in known}
         if isinstance(kwargs.get("normalisation"), Mapping):
@@ -179,32 +186,137 @@ class ModelMetadata:
         return meta
 
     def validate(self, source: str = "model") -> None:
-        """Check value ranges; raise :class:`ModelContractError` naming the field."""
-        problems = []
-        if self.tile_size < 32:
-            problems.append(f"tile_size {self.tile_size} < 32")
-        if not (0 < float(self.gsd_m) < 100):
-            problems.append(f"gsd_m {self.gsd_m} outside (0, 100) m")
-        if self.channels != 3:
-            problems.append(f"channels {self.channels} != 3")
-        for name in ("score_threshold", "mask_threshold"):
-            v = getattr(self, name)
-            if not (0.0 <= float(v) <= 1.0):
-                problems.append(f"{name} {v} outside [0, 1]")
-        missing = [o for o in OUTPUT_NAMES if o not in self.outputs]
-        if missing:
-            problems.append(f"outputs lack {missing}")
-        unknown = [m for m in self.modules if m not in MODULE_NAMES]
-        if unknown:
-            problems.append(f"unknown modules {unknown}")
-        if self.footprint_source not in MODEL_FOOTPRINT_SOURCES:
-            problems.append(
-                f"footprint_source {self.footprint_source!r} (a model can name {', '.join(MODEL_FOOTPRINT_SOURCES)})"
-            )
-        if self.tta not in MODEL_TTA_CHOICES:
-            problems.append(f"tta {self.tta!r} (choose one of {', '.join(map(str, MODEL_TTA_CHOICES))})")
+        """Check types and value ranges; raise :class:`ModelContractError` naming the fields."""
+        problems = metadata_problems(asdict(self))
+        if not problems:
+            missing = [o for o in OUTPUT_NAMES if o not in self.outputs]
+            if missing:
+                problems.append(f"outputs lack {missing}")
         if problems:
             raise ModelContractError(f"{source}: invalid mlsbrn metadata: " + "; ".join(problems))
 
     def module_on(self, name: str) -> bool:
         return bool(self.modules.get(name, False))
+
+
+# --------------------------------------------------------------------------------------------------
+# The metadata schema: each field's type and bounds
+# --------------------------------------------------------------------------------------------------
+
+
+def _integer(lo: int, hi: int) -> Callable[[Any], Optional[str]]:
+    def check(v: Any) -> Optional[str]:
+        if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+            return f"must be an integer, not {v!r}"[:120]
+        return None if lo <= int(v) <= hi else f"{v} is outside [{lo}, {hi}]"
+
+    return check
+
+
+def _real(lo: float, hi: float, open_lo: bool = False) -> Callable[[Any], Optional[str]]:
+    def check(v: Any) -> Optional[str]:
+        if isinstance(v, bool) or not isinstance(v, numbers.Real):
+            return f"must be a number, not {v!r}"[:120]
+        f = float(v)
+        ok = math.isfinite(f) and (lo < f if open_lo else lo <= f) and f <= hi
+        return None if ok else f"{v} is outside {'(' if open_lo else '['}{lo:g}, {hi:g}]"
+
+    return check
+
+
+def _text(max_len: int = 200) -> Callable[[Any], Optional[str]]:
+    def check(v: Any) -> Optional[str]:
+        if not isinstance(v, str) or not v.strip():
+            return f"must be a non-empty string, not {v!r}"[:120]
+        return None if len(v) <= max_len else f"is {len(v)} characters long (at most {max_len})"
+
+    return check
+
+
+def _one_of(choices: Tuple[Any, ...]) -> Callable[[Any], Optional[str]]:
+    def check(v: Any) -> Optional[str]:
+        ok = not isinstance(v, (bool, dict, list)) and v in choices
+        return None if ok else f"{v!r} is not one of {', '.join(map(str, choices))}"[:160]
+
+    return check
+
+
+def _object(v: Any) -> Optional[str]:
+    return None if isinstance(v, Mapping) else f"must be a JSON object, not {type(v).__name__}"
+
+
+def _modules(v: Any) -> Optional[str]:
+    if not isinstance(v, Mapping):
+        return f"must be a JSON object of module name -> true/false, not {type(v).__name__}"
+    unknown = [str(k)[:30] for k in v if k not in MODULE_NAMES]
+    if unknown:
+        return f"unknown modules {unknown} (known: {', '.join(MODULE_NAMES)})"
+    bad = [str(k) for k, on in v.items() if not isinstance(on, bool)]
+    return f"modules {bad} must be true or false" if bad else None
+
+
+def _numbers(v: Any, positive: bool) -> bool:
+    return (
+        isinstance(v, list)
+        and 1 <= len(v) <= 4
+        and all(
+            isinstance(x, numbers.Real) and not isinstance(x, bool) and math.isfinite(float(x)) for x in v
+        )
+        and (not positive or all(float(x) > 0 for x in v))
+    )
+
+
+def _normalisation(v: Any) -> Optional[str]:
+    if not isinstance(v, Mapping):
+        return f"must be a JSON object with mean, std, in_graph, not {type(v).__name__}"
+    unknown = [str(k)[:30] for k in v if k not in ("mean", "std", "in_graph")]
+    if unknown:
+        return f"unknown keys {unknown} (known: mean, std, in_graph)"
+    if "mean" in v and not _numbers(v["mean"], False):
+        return "mean must be a list of 1 to 4 finite numbers"
+    if "std" in v and not _numbers(v["std"], True):
+        return "std must be a list of 1 to 4 positive numbers"
+    if "in_graph" in v and not isinstance(v["in_graph"], bool):
+        return "in_graph must be true or false"
+    return None
+
+
+def _outputs(v: Any) -> Optional[str]:
+    if not isinstance(v, Mapping) or not all(isinstance(x, Mapping) for x in v.values()):
+        return "must be a JSON object of output name -> {shape, units}"
+    return None
+
+
+#: Field -> check (``None`` when the value is fine, else what is wrong). A model's tile is at most
+#: :data:`MAX_TILE_SIZE` px: one tile's input and masks must fit in memory.
+MAX_TILE_SIZE = 4096
+FIELD_RULES: Dict[str, Callable[[Any], Optional[str]]] = {
+    "model_name": _text(),
+    "model_version": _text(),
+    "tile_size": _integer(32, MAX_TILE_SIZE),
+    "gsd_m": _real(0.0, 100.0, open_lo=True),
+    "channels": _one_of((3,)),
+    "score_threshold": _real(0.0, 1.0),
+    "mask_threshold": _real(0.0, 1.0),
+    "mask_size": _integer(2, 512),
+    "max_building_px": _integer(0, 1_000_000),
+    "modules": _modules,
+    "normalisation": _normalisation,
+    "outputs": _outputs,
+    "training": _object,
+    "architecture": _object,
+    "footprint_source": _one_of(MODEL_FOOTPRINT_SOURCES),
+    "tta": _one_of(MODEL_TTA_CHOICES),
+    "schema_version": _integer(SCHEMA_VERSION, SCHEMA_VERSION),
+}
+
+
+def metadata_problems(raw: Mapping[str, Any]) -> List[str]:
+    """What is wrong with the known fields of a metadata object (empty when nothing)."""
+    out = []
+    for key, rule in FIELD_RULES.items():
+        if key in raw:
+            problem = rule(raw[key])
+            if problem:
+                out.append(f"{key} {problem}")
+    return out

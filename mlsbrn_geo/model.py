@@ -7,6 +7,7 @@ test oracles that produce the same record from ground truth (so they exercise th
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -71,11 +72,130 @@ class TileDetections:
         )
 
 
+class ModelOutputError(InputError):
+    """A model's outputs break the contract (shapes, non-finite values): the model is at fault."""
+
+
+def model_label(model: Any) -> str:
+    """How errors name a predictor: its file name, else its metadata's name."""
+    inner = getattr(model, "predictor", model)  # through a test-time augmentation wrapper
+    path = getattr(inner, "path", None)
+    if path is not None:
+        return Path(str(path)).name
+    meta = getattr(inner, "metadata", None)
+    return str(getattr(meta, "model_name", type(inner).__name__))
+
+
+def _bad_output(model: str, tile: Any, what: str) -> ModelOutputError:
+    where = f" on tile {tile}" if tile is not None else ""
+    return ModelOutputError(
+        f"model {model} returned {what}{where}: the model, not the image, is at fault; re-export it with "
+        "`mlsbrn-train export` or use another model"
+    )
+
+
+def check_detections(
+    det: TileDetections, tile_size: int, model: str = "model", tile: Any = None
+) -> TileDetections:
+    """Check a tile's detections against the contract; boxes clipped to the tile, scores and masks to 0..1.
+
+    Raises :class:`ModelOutputError` (naming ``model`` and ``tile``) for inconsistent shapes, non-finite
+    per-building values or offsets longer than the tile. Non-finite image-level angles become NaN
+    ("not predicted").
+    """
+    try:
+        boxes = np.asarray(det.boxes, dtype=np.float32)
+        scores = np.asarray(det.scores, dtype=np.float32)
+        roofs = np.asarray(det.roof_masks, dtype=np.float32)
+        feet = np.asarray(det.footprint_masks, dtype=np.float32)
+        offsets = np.asarray(det.offsets, dtype=np.float32)
+        heights = np.asarray(det.heights, dtype=np.float32)
+        tan = float(np.asarray(det.off_nadir_tan, dtype=np.float64).reshape(-1)[0])
+        sc = np.asarray(det.offset_angle_sincos, dtype=np.float64).reshape(-1)[:2]
+    except (TypeError, ValueError, IndexError, OverflowError):
+        raise _bad_output(model, tile, "outputs that are not arrays of numbers") from None
+    if boxes.ndim != 2 or boxes.shape[1] != 4:
+        raise _bad_output(model, tile, f"boxes of shape {boxes.shape} (expected [K, 4])")
+    k = boxes.shape[0]
+    for name, a, nd in (("scores", scores, 1), ("offsets", offsets, 2), ("heights", heights, 1)):
+        if a.ndim != nd or a.shape[0] != k or (nd == 2 and a.shape[1] != 2):
+            want = "[K, 2]" if nd == 2 else "[K]"
+            raise _bad_output(model, tile, f"{name} of shape {a.shape} for {k} boxes (expected {want})")
+    for name, a in (("roof_masks", roofs), ("footprint_masks", feet)):
+        if a.ndim != 3 or a.shape[0] != k or (k and min(a.shape[1:]) < 1):
+            raise _bad_output(model, tile, f"{name} of shape {a.shape} for {k} boxes (expected [K, M, M])")
+    for name, a in (
+        ("boxes", boxes),
+        ("scores", scores),
+        ("offsets", offsets),
+        ("heights", heights),
+        ("roof_masks", roofs),
+        ("footprint_masks", feet),
+    ):
+        if not np.isfinite(a).all():
+            raise _bad_output(model, tile, f"non-finite {name} (NaN or infinity)")
+    if k and np.abs(offsets).max() > tile_size:
+        raise _bad_output(
+            model, tile, f"offsets of {np.abs(offsets).max():.3g} px, longer than the {tile_size} px tile"
+        )
+    ts = float(tile_size)
+    return TileDetections(
+        boxes=np.clip(boxes, 0.0, ts),
+        scores=np.clip(scores, 0.0, 1.0),
+        roof_masks=np.clip(roofs, 0.0, 1.0),
+        footprint_masks=np.clip(feet, 0.0, 1.0),
+        offsets=offsets,
+        heights=heights,
+        off_nadir_tan=tan if math.isfinite(tan) else float("nan"),
+        offset_angle_sincos=(
+            (float(sc[0]), float(sc[1])) if sc.size == 2 and np.isfinite(sc).all() else (math.nan, math.nan)
+        ),
+    )
+
+
 class Predictor(Protocol):
     metadata: ModelMetadata
 
     def predict(self, image: np.ndarray, job: Any = None) -> TileDetections:
         """``image``: float32 ``[3, H, W]`` RGB 0..255 with H = W = tile_size."""
+
+
+def detections_from_outputs(
+    out: Dict[str, Any], mask_size: int, model: str = "model", tile: Any = None
+) -> TileDetections:
+    """The graph's outputs (:data:`~mlsbrn_geo.contract.OUTPUT_NAMES` -> arrays) as a
+    :class:`TileDetections`; :class:`ModelOutputError` when their shapes cannot be read as the contract's."""
+    try:
+        a = {k: np.asarray(out[k], dtype=np.float32) for k in OUTPUT_NAMES}
+    except (KeyError, TypeError, ValueError):
+        raise _bad_output(model, tile, "outputs that are not arrays of numbers") from None
+    boxes = a["boxes"]
+    if boxes.ndim != 2 or boxes.shape[-1] != 4:
+        raise _bad_output(model, tile, f"boxes of shape {boxes.shape} (expected [K, 4])")
+    k = boxes.shape[0]
+
+    def masks(name: str) -> np.ndarray:
+        m = a[name]
+        if m.size == 0 and k == 0:
+            return np.zeros((0, mask_size, mask_size), np.float32)
+        if m.ndim != 4 or m.shape[:2] != (k, 1):
+            raise _bad_output(model, tile, f"{name} of shape {m.shape} for {k} boxes (expected [K, 1, M, M])")
+        return m.reshape(k, m.shape[-2], m.shape[-1])
+
+    for name in ("off_nadir_tan", "offset_angle_sincos"):
+        if a[name].size < (1 if name == "off_nadir_tan" else 2):
+            raise _bad_output(model, tile, f"{name} of shape {a[name].shape}")
+    sincos = a["offset_angle_sincos"].astype(np.float64).reshape(-1)
+    return TileDetections(
+        boxes=boxes,
+        scores=a["scores"].reshape(-1) if a["scores"].ndim <= 1 else a["scores"],
+        roof_masks=masks("roof_masks"),
+        footprint_masks=masks("footprint_masks"),
+        offsets=a["offsets"],
+        heights=a["heights"].reshape(-1) if a["heights"].ndim <= 1 else a["heights"],
+        off_nadir_tan=float(a["off_nadir_tan"].reshape(-1)[0]),
+        offset_angle_sincos=(float(sincos[0]), float(sincos[1])),
+    )
 
 
 def available_providers() -> List[str]:
@@ -156,26 +276,17 @@ class OnnxModel:
 
     def predict(self, image: np.ndarray, job: Any = None) -> TileDetections:
         x = np.ascontiguousarray(image, dtype=np.float32)[None]
-        res = self.session.run(OUTPUT_NAMES, {INPUT_NAME: x})
-        out: Dict[str, np.ndarray] = dict(zip(OUTPUT_NAMES, res))
-        m = int(self.metadata.mask_size)
-
-        def masks(a: np.ndarray) -> np.ndarray:
-            a = np.asarray(a, dtype=np.float32)
-            return (
-                a.reshape(a.shape[0], a.shape[-2], a.shape[-1]) if a.size else np.zeros((0, m, m), np.float32)
-            )
-
-        sincos = np.asarray(out["offset_angle_sincos"], dtype=np.float64).reshape(-1)
-        return TileDetections(
-            boxes=np.asarray(out["boxes"], np.float32).reshape(-1, 4),
-            scores=np.asarray(out["scores"], np.float32).reshape(-1),
-            roof_masks=masks(out["roof_masks"]),
-            footprint_masks=masks(out["footprint_masks"]),
-            offsets=np.asarray(out["offsets"], np.float32).reshape(-1, 2),
-            heights=np.asarray(out["heights"], np.float32).reshape(-1),
-            off_nadir_tan=float(np.asarray(out["off_nadir_tan"]).reshape(-1)[0]),
-            offset_angle_sincos=(float(sincos[0]), float(sincos[1])),
+        try:
+            res = self.session.run(OUTPUT_NAMES, {INPUT_NAME: x})
+        except Exception as exc:  # onnxruntime's own error types (a graph that fails at run time)
+            raise _bad_output(
+                self.path.name, getattr(job, "index", None), f"an error ({str(exc).splitlines()[0][:120]})"
+            ) from None
+        return detections_from_outputs(
+            dict(zip(OUTPUT_NAMES, res)),
+            int(self.metadata.mask_size),
+            self.path.name,
+            getattr(job, "index", None),
         )
 
     def info(self) -> Dict[str, Any]:

@@ -90,18 +90,45 @@ class RasterInfo:
     view: Dict[str, Any] = field(default_factory=dict)
 
 
+def is_gdal_virtual(path: PathLike) -> bool:
+    """A GDAL virtual path (``/vsizip/``, ``/vsicurl/``, ...) or a URL: not checked as a local file."""
+    s = os.fspath(path)
+    return s.startswith("/vsi") or "://" in s
+
+
 def _open(path: PathLike) -> rasterio.io.DatasetReader:
-    p = Path(path)
-    if not p.exists():
-        raise InputError(f"{p}: no such file")
-    if p.is_dir():
-        raise InputError(f"{p} is a folder, not a raster file")
+    name = os.fspath(path)
+    virtual = is_gdal_virtual(name)
+    p = Path(name)
+    if not virtual:
+        if not p.exists():
+            raise InputError(f"{p}: no such file")
+        if p.is_dir():
+            raise InputError(f"{p} is a folder, not a raster file")
+        if not p.is_file():
+            raise InputError(f"{p} is not a regular file (a device, pipe or socket); give a raster file")
     try:
-        return rasterio.open(p)
+        return rasterio.open(name)
     except RasterioError as exc:
+        first = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        if virtual:
+            raise InputError(
+                f"{name}: GDAL cannot open this path ({first}); check the archive / URL and the file inside it"
+            ) from None
         raise InputError(
-            f"{p} is not a raster GDAL can read ({str(exc).splitlines()[0]}); give a GeoTIFF or another GDAL raster"
+            f"{p} is not a raster GDAL can read ({first}); give a GeoTIFF or another GDAL raster"
         ) from None
+
+
+def _transform_problem(t: Affine) -> Optional[str]:
+    """What is wrong with a geotransform (non-finite values, zero pixel size), or ``None``."""
+    coeffs = tuple(t)[:6]
+    if not all(math.isfinite(c) for c in coeffs):
+        return f"has non-finite values ({', '.join(f'{c:g}' for c in coeffs)})"
+    det = t.a * t.e - t.b * t.d
+    if not det or not math.isfinite(det):
+        return f"has a zero pixel size ({t.a:g} x {t.e:g})"
+    return None
 
 
 def _is_metric_projected(crs: rasterio.crs.CRS) -> bool:
@@ -145,6 +172,7 @@ class RasterSource:
         stretch_percentiles: Tuple[float, float] = (2.0, 98.0),
     ) -> None:
         self.path = Path(path)
+        self.name = os.fspath(path)  # as given: GDAL /vsi paths keep their double slashes
         self.ds = _open(path)
         try:
             self._init(bands, pixel_coords, stretch_percentiles)
@@ -157,6 +185,7 @@ class RasterSource:
         ds = self.ds
         self.width, self.height, self.count = ds.width, ds.height, ds.count
         self.dtype = np.dtype(ds.dtypes[0])
+        self.palette: Optional[np.ndarray] = None  # colour-map lookup table of a palette raster
         if self.dtype.kind == "c":
             raise InputError(
                 f"{self.path}: complex-valued bands ({self.dtype}) are not imagery; give an RGB image"
@@ -170,11 +199,23 @@ class RasterSource:
                 f"{self.path} has no CRS / georeference; georeference it (e.g. gdal_translate -a_srs -a_ullr) "
                 "or pass pixel_coords=True (CLI: --pixel-coords) to get outputs in pixel coordinates"
             )
+        problem = _transform_problem(ds.transform) if georef else None
+        if problem and not pixel_coords:
+            raise InputError(
+                f"{self.path}: its geotransform {problem}; fix the georeference (e.g. gdal_edit.py -a_ullr) "
+                "or pass pixel_coords=True (CLI: --pixel-coords) to work in pixel coordinates"
+            )
+        georef = georef and not problem
         self.crs = ds.crs if georef else None
         self.transform: Affine = ds.transform if georef else Affine.identity()
         self._setup_metric()
+        if self.gsd_m is not None and not (math.isfinite(self.gsd_m) and self.gsd_m > 0):
+            raise InputError(
+                f"{self.path}: its coordinates do not fit its CRS {self.crs.to_string()[:40]} (e.g. metres "
+                "labelled as degrees), so no pixel size follows; fix the CRS (gdal_edit.py -a_srs)"
+            )
         self.stretch: Optional[List[Stretch]] = None
-        if self.dtype != np.uint8:
+        if self.dtype != np.uint8 and self.palette is None:
             self.stretch = self._scene_stretch(pct)
         flags = [ds.mask_flag_enums[b - 1] for b in sorted(set(self.bands))]
         self.has_mask = (
@@ -200,6 +241,9 @@ class RasterSource:
                 ci.index(ColorInterp.blue) + 1,
             ]
         data = [i + 1 for i, c in enumerate(ci) if c not in (ColorInterp.alpha,)]
+        if len(data) == 1 and ci[data[0] - 1] == ColorInterp.palette:
+            self.palette = self._palette_lut(data[0])
+            return [data[0]] * 3
         if len(data) == 1:
             return [data[0]] * 3
         if len(data) == 3 and ds.count <= 4:
@@ -212,6 +256,21 @@ class RasterSource:
             f"{self.path} has {ds.count} bands ({', '.join(c.name for c in ci)}) and no red/green/blue colour "
             "interpretation: pass bands=R,G,B (CLI: --bands 3,2,1) to say which are red, green and blue"
         )
+
+    def _palette_lut(self, band: int) -> np.ndarray:
+        """The colour map of a palette band as a ``[N, 3]`` lookup table (index -> R, G, B)."""
+        try:
+            cmap = self.ds.colormap(band)
+        except (ValueError, RasterioError):
+            raise InputError(
+                f"{self.path}: band {band} is a palette band without a colour map; expand it to RGB "
+                "(gdal_translate -expand rgb) or pass bands=... (CLI: --bands 1)"
+            ) from None
+        n = max(256, max(cmap) + 1 if cmap else 0)
+        lut = np.zeros((n, 3), dtype=np.float32)
+        for k, rgba in cmap.items():
+            lut[int(k)] = rgba[:3]
+        return lut
 
     def _probe(self) -> None:
         """Read the first and last blocks so that truncated or corrupt files fail now, clearly."""
@@ -296,7 +355,8 @@ class RasterSource:
                 uniq,
                 window=window,
                 out_shape=(len(uniq), h, w),
-                resampling=Resampling.bilinear,
+                # colour indices are not numbers: a palette raster is resampled by nearest neighbour
+                resampling=Resampling.bilinear if self.palette is None else Resampling.nearest,
             )
             valid = self.ds.dataset_mask(window=window, out_shape=(h, w)) > 0
         except RasterioError as exc:
@@ -304,6 +364,10 @@ class RasterSource:
                 f"{self.path}: reading window {window} failed ({str(exc).splitlines()[0]}); "
                 "the file is truncated or corrupt"
             ) from None
+        if self.palette is not None:
+            lut = self.palette
+            rgb = lut[np.clip(data[0].astype(np.int64), 0, len(lut) - 1)].transpose(2, 0, 1)
+            return np.ascontiguousarray(rgb, dtype=np.float32), valid
         idx = {b: i for i, b in enumerate(uniq)}
         rgb = np.empty((3, h, w), dtype=np.float32)
         for k, b in enumerate(self.bands):

@@ -21,7 +21,7 @@ import shapely
 from rasterio.windows import Window
 from shapely import wkb
 
-from .model import Predictor, TileDetections
+from .model import Predictor, TileDetections, check_detections, model_label
 from .vectorize import masks_to_polygons, tile_to_source, translate
 
 #: Where footprints come from: the ROFE mask, the roof moved back by the predicted offset, or by the
@@ -93,21 +93,18 @@ class TilePlan:
         return iter(self.jobs)
 
 
+def _axis_count(n_src: int, tile_src: int, stride_src: int) -> int:
+    return 1 if n_src <= tile_src else int(math.ceil((n_src - tile_src) / stride_src)) + 1
+
+
 def _axis_starts(n_src: int, tile_src: int, stride_src: int) -> List[int]:
-    if n_src <= tile_src:
-        return [0]
-    count = int(math.ceil((n_src - tile_src) / stride_src)) + 1
-    return [i * stride_src for i in range(count)]
+    return [i * stride_src for i in range(_axis_count(n_src, tile_src, stride_src))]
 
 
-def plan_tiles(
-    width: int, height: int, tile_size: int, overlap: int, scale: Tuple[float, float] = (1.0, 1.0)
-) -> TilePlan:
-    """Cover ``width x height`` source pixels with tiles of ``tile_size`` model pixels.
-
-    ``overlap`` is in model pixels and must be less than half the tile; ``scale`` is source pixels per
-    model pixel along x and y.
-    """
+def _sizes(
+    tile_size: int, overlap: int, scale: Tuple[float, float]
+) -> Tuple[Tuple[int, int], Tuple[int, int]]:
+    """Tile and stride sizes (x, y) in source pixels."""
     if tile_size < 16:
         raise ValueError(f"tile_size {tile_size} too small")
     if not 0 <= overlap <= tile_size // 2:
@@ -121,9 +118,93 @@ def plan_tiles(
         max(1, int(round((tile_size - overlap) * sx))),
         max(1, int(round((tile_size - overlap) * sy))),
     )
-    half = (tiles_src[0] - strides_src[0]) / 2.0, (tiles_src[1] - strides_src[1]) / 2.0
+    return tiles_src, strides_src
+
+
+def count_tiles(
+    width: int, height: int, tile_size: int, overlap: int, scale: Tuple[float, float] = (1.0, 1.0)
+) -> int:
+    """How many tiles :func:`plan_tiles` would plan, computed without planning them."""
+    (tw, th), (stx, sty) = _sizes(tile_size, overlap, scale)
+    return _axis_count(width, tw, stx) * _axis_count(height, th, sty)
+
+
+#: Seconds per model run on a 512 px tile: the default model with onnxruntime on this project's 2-core
+#: CPU (462 ms/tile, docs/user-guide.md "Performance"); other tile sizes scale with the tile's area.
+SECONDS_PER_512_TILE = 0.46
+
+
+@dataclass
+class WorkEstimate:
+    """The work a run plans, known before any pixel is read.
+
+    Attributes:
+        tiles: tiles planned; ``tta``: model runs per tile; ``tile_size``: model pixels.
+        scale: source pixels per model pixel (x, y); ``image_gsd_m``, ``model_gsd_m``: metres.
+    """
+
+    tiles: int
+    tta: int
+    tile_size: int
+    scale: Tuple[float, float]
+    image_gsd_m: Optional[float]
+    model_gsd_m: float
+
+    @property
+    def model_runs(self) -> int:
+        return self.tiles * self.tta
+
+    @property
+    def seconds(self) -> float:
+        """At :data:`SECONDS_PER_512_TILE` (a 2-core CPU): a rough figure, faster on a GPU."""
+        return self.model_runs * SECONDS_PER_512_TILE * (self.tile_size / 512.0) ** 2
+
+    def describe(self) -> str:
+        h = self.seconds / 3600.0
+        t = f"{h:.1f} h" if h >= 1 else f"{self.seconds / 60.0:.0f} min"
+        return f"{self.tiles} tiles x {self.tta} model runs, about {t} on a 2-core CPU"
+
+    def check(self, max_tiles: Optional[int]) -> None:
+        """Raise :class:`~mlsbrn_geo.errors.InputError` with the estimate when over ``max_tiles``."""
+        from .errors import InputError
+
+        if max_tiles is None or self.tiles <= max_tiles:
+            return
+        hint = ""
+        up = 1.0 / min(self.scale)
+        if self.image_gsd_m is not None and up > 4:
+            hint = (
+                f"; the image's GSD ({self.image_gsd_m:.3g} m) is {up:.0f}x coarser than the model's "
+                f"({self.model_gsd_m:g} m): check its georeference or use a model for this GSD"
+            )
+        raise InputError(
+            f"this run plans {self.describe()}, more than the limit of {max_tiles} tiles{hint}; "
+            f"pass --max-tiles {self.tiles} (API: max_tiles={self.tiles}) to run it anyway"
+        )
+
+    def to_dict(self) -> Dict[str, Any]:
+        return {
+            "tiles": self.tiles,
+            "tta": self.tta,
+            "model_runs": self.model_runs,
+            "seconds_2core_cpu": round(self.seconds, 1),
+            "estimate": self.describe(),
+        }
+
+
+def plan_tiles(
+    width: int, height: int, tile_size: int, overlap: int, scale: Tuple[float, float] = (1.0, 1.0)
+) -> TilePlan:
+    """Cover ``width x height`` source pixels with tiles of ``tile_size`` model pixels.
+
+    ``overlap`` is in model pixels and must be less than half the tile; ``scale`` is source pixels per
+    model pixel along x and y.
+    """
+    sx, sy = float(scale[0]), float(scale[1])
+    tiles_src, strides_src = _sizes(tile_size, overlap, scale)
     xs = _axis_starts(width, tiles_src[0], strides_src[0])
     ys = _axis_starts(height, tiles_src[1], strides_src[1])
+    half = (tiles_src[0] - strides_src[0]) / 2.0, (tiles_src[1] - strides_src[1]) / 2.0
     plan = TilePlan(width, height, tile_size, overlap, (sx, sy))
     for j, y0 in enumerate(ys):
         for i, x0 in enumerate(xs):
@@ -261,7 +342,7 @@ def run_tile(source: Any, model: Predictor, job: TileJob, params: PostParams) ->
     else:
         img, vmask = rgb, valid
     t1 = time.perf_counter()
-    det = model.predict(img, job)
+    det = check_detections(model.predict(img, job), ts, model_label(model), job.index)
     t2 = time.perf_counter()
     res.off_nadir_tan = float(det.off_nadir_tan)
     res.offset_angle_sincos = (float(det.offset_angle_sincos[0]), float(det.offset_angle_sincos[1]))

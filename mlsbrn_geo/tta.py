@@ -26,7 +26,7 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 import numpy as np
 
 from .contract import MODEL_TTA_CHOICES, ModelMetadata
-from .model import Predictor, TileDetections
+from .model import Predictor, TileDetections, check_detections, model_label
 
 #: Candidate numbers of copies.
 TTA_CHOICES: Tuple[int, ...] = MODEL_TTA_CHOICES
@@ -220,7 +220,12 @@ class TestTimeAugmented:
         size = int(image.shape[-1])
         if image.shape[-2] != size:
             raise ValueError(f"test-time augmentation needs a square tile, got {image.shape[-2:]}")
-        copies = [t.undo(self.predictor.predict(t.apply(image), job), size) for t in self.transforms]
+        label = model_label(self.predictor)
+        tile = getattr(job, "index", None)
+        copies = [
+            t.undo(check_detections(self.predictor.predict(t.apply(image), job), size, label, tile), size)
+            for t in self.transforms
+        ]
         return fuse(copies, int(self.metadata.mask_size), self.min_score)
 
 
