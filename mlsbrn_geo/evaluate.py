@@ -282,8 +282,13 @@ def _read_buildings_layer(path: object, role: str) -> object:
     from .errors import InputError
 
     p = Path(str(path))
-    if not p.exists():
-        raise InputError(f"{role} file {p}: no such file")
+    if not str(path).startswith("/vsi"):
+        if not p.exists():
+            raise InputError(f"{role} file {p}: no such file")
+        if not p.is_file():
+            raise InputError(
+                f"{role} file {p} is not a regular file; give a GeoPackage or another vector file"
+            )
     try:
         import pyogrio
 
@@ -302,8 +307,39 @@ def _read_buildings_layer(path: object, role: str) -> object:
         layer = layers[0]
     else:
         raise InputError(f"{role} file {p} has layers {layers} and none is named 'buildings'; keep one layer")
-    gdf = gpd.read_file(str(p), layer=layer)
-    return gdf[gdf.geometry.notna() & ~gdf.geometry.is_empty]
+    try:
+        gdf = gpd.read_file(str(p), layer=layer)
+    except Exception as exc:  # pyogrio / fiona errors
+        raise InputError(
+            f"{role} file {p}: layer {layer!r} cannot be read ({str(exc).splitlines()[0][:100]})"
+        ) from None
+    if not isinstance(gdf, gpd.GeoDataFrame) or gdf.geometry is None or "geometry" not in gdf:
+        raise InputError(
+            f"{role} file {p}: layer {layer!r} has no geometry; give polygons (e.g. a GeoPackage)"
+        )
+    gdf = gdf[gdf.geometry.notna() & ~gdf.geometry.is_empty]
+    kinds = set(gdf.geom_type)
+    if kinds - {"Polygon", "MultiPolygon"}:
+        raise InputError(
+            f"{role} file {p}: layer {layer!r} holds {', '.join(sorted(kinds))} geometries; building "
+            "footprints must be polygons"
+        )
+    if gdf.crs is not None and gdf.crs.is_geographic and len(gdf):
+        x0, y0, x1, y1 = gdf.total_bounds
+        if not (-180.5 <= x0 <= x1 <= 360.5 and -90.5 <= y0 <= y1 <= 90.5):
+            raise InputError(
+                f"{role} file {p}: coordinates up to {max(abs(x0), abs(x1), abs(y0), abs(y1)):.0f} are not "
+                f"degrees, yet the CRS is {gdf.crs.to_string()} (geographic); fix the CRS of the file"
+            )
+    import pandas as pd
+
+    for name in ("height_m", "score"):
+        if name in gdf.columns:
+            v = pd.to_numeric(gdf[name], errors="coerce")
+            if (v.isna() & gdf[name].notna()).any():
+                raise InputError(f"{role} file {p}: field '{name}' holds values that are not numbers")
+            gdf = gdf.assign(**{name: v.astype(float)})
+    return gdf
 
 
 def evaluate_files(

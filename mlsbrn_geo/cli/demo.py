@@ -9,7 +9,7 @@ from typing import Any
 import numpy as np
 
 from ..errors import InputError
-from ..io_atomic import atomic_path, check_writable
+from ..io_atomic import OutputTransaction, atomic_path, check_outputs
 from ..progress import TqdmProgress
 from ..tta import TTA_CHOICES
 
@@ -108,13 +108,13 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out_dir)
     out.mkdir(parents=True, exist_ok=True)
     gpkg, cj, png = out / "buildings.gpkg", out / "buildings.city.json", out / "preview.png"
-    for p in (gpkg, cj, png):
-        check_writable(p, args.overwrite)
+    check_outputs([gpkg, cj, png], args.overwrite, [image, getattr(model, "path", None)])
     with TqdmProgress("tiles", unit="tile", disable=bool(args.quiet)) as bar:
         res = reconstruct(image, model, tta=args.tta, progress=bar)
-    res.to_gpkg(gpkg, overwrite=args.overwrite)
-    rep = res.to_cityjson(cj, overwrite=args.overwrite)
-    write_preview(image, res, png, overwrite=args.overwrite)
+    with OutputTransaction(overwrite=args.overwrite):  # the three files, or none
+        res.to_gpkg(gpkg, overwrite=args.overwrite)
+        rep = res.to_cityjson(cj, overwrite=args.overwrite)
+        write_preview(image, res, png, overwrite=args.overwrite)
     print(
         f"{len(res.buildings)} buildings from {image.name} with {res.run['model_name']} "
         f"{res.run['model_version']} (tta {res.run['parameters']['tta']}) -> {gpkg}, {cj}, {png}"

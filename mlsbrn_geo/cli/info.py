@@ -36,10 +36,10 @@ def describe_image(
 ) -> Dict[str, Any]:
     from dataclasses import asdict
 
-    from ..api import load_model
+    from ..api import DEFAULT_MAX_TILES, estimate_work, load_model
     from ..errors import InputError
     from ..raster import RasterSource
-    from ..tiling import plan_tiles, required_overlap
+    from ..tiling import required_overlap
     from .reconstruct import _bands
 
     with RasterSource(path, bands=_bands(bands), pixel_coords=pixel_coords) as src:
@@ -50,9 +50,13 @@ def describe_image(
             out["plan"] = f"no plan: {exc}"
             return out
         meta = m.metadata
-        scale = (meta.gsd_m / src.gsd_xy_m[0], meta.gsd_m / src.gsd_xy_m[1]) if src.gsd_m else (1.0, 1.0)
         ov = required_overlap(meta.max_building_px, meta.tile_size)
-        plan = plan_tiles(src.width, src.height, meta.tile_size, ov, scale)
+        try:
+            work = estimate_work(src, meta, ov, int(meta.tta))
+        except InputError as exc:
+            out["plan"] = f"no plan: {exc}"
+            return out
+        scale = work.scale
         vm = src.view_metadata()
         out["plan"] = {
             "model": f"{meta.model_name} {meta.model_version}",
@@ -60,15 +64,25 @@ def describe_image(
             "resample_factor": [1.0 / scale[0], 1.0 / scale[1]],
             "tile_size": meta.tile_size,
             "tile_overlap_px": ov,
-            "tiles": len(plan),
+            "tiles": work.tiles,
+            "tta": work.tta,
+            "estimate": work.describe(),
+            "max_tiles": DEFAULT_MAX_TILES,
+            "within_limit": work.tiles <= DEFAULT_MAX_TILES,
             "angles": "metadata (" + vm.source + ")" if vm.complete else "predicted by the model",
         }
+        if work.tiles > DEFAULT_MAX_TILES:
+            out["plan"]["note"] = f"reconstruct stops unless given --max-tiles {work.tiles}"
     return out
 
 
 def run(args: argparse.Namespace) -> int:
     p = Path(args.path)
-    d = describe_model(p) if _is_onnx(p) else describe_image(p, args.model, args.bands, args.pixel_coords)
+    d = (
+        describe_model(p)
+        if _is_onnx(p)
+        else describe_image(args.path, args.model, args.bands, args.pixel_coords)
+    )
     if args.json:
         print(json.dumps(d, indent=2, default=str))
         return 0

@@ -3,14 +3,13 @@
 from __future__ import annotations
 
 import argparse
-import contextlib
 import sys
 from pathlib import Path
 from typing import List, Optional
 
-from ..errors import InputError, MlsbrnError
+from ..errors import InputError
 from ..geometry import ANGLE_MODES
-from ..io_atomic import check_writable
+from ..io_atomic import OutputTransaction, check_outputs
 from ..progress import TqdmProgress
 from ..regularise import METHODS
 from ..tiling import FOOTPRINT_SOURCES
@@ -21,9 +20,12 @@ def _bands(text: Optional[str]) -> Optional[List[int]]:
     if text is None:
         return None
     try:
-        return [int(b) for b in text.split(",")]
+        bands = [int(b) for b in text.split(",")]
     except ValueError:
-        raise InputError(f"--bands {text!r}: give band numbers like 3,2,1 or 1") from None
+        bands = []
+    if len(bands) not in (1, 3) or min(bands) < 1:
+        raise InputError(f"--bands {text[:40]!r}: give band numbers like 3,2,1 or 1")
+    return bands
 
 
 def add_parser(subparsers) -> None:
@@ -81,18 +83,29 @@ def add_parser(subparsers) -> None:
         help="test-time augmentation: run the model on N mirrored/turned copies of each tile and fuse them "
         "(1 = off, 2, 4, 8; N model runs per tile); default: the model's (mlsbrn info: tta)",
     )
+    p.add_argument(
+        "--max-tiles",
+        type=int,
+        metavar="N",
+        help="most tiles a run may plan (default 5000; mlsbrn info IMAGE shows a run's estimate)",
+    )
+    p.add_argument(
+        "--record-absolute-paths",
+        action="store_true",
+        help="the GeoPackage's run record names the image and model by absolute paths "
+        "(default: relative to the GeoPackage's folder)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..api import reconstruct
+    from ..api import DEFAULT_MAX_TILES, DEFAULT_MODEL, reconstruct
+    from ..raster import sidecar_path
 
-    outputs = [Path(args.output)] + [Path(x) for x in (args.cityjson, args.obj) if x]
-    if len(set(outputs)) != len(outputs):
-        raise InputError("the output files must differ")
-    for o in outputs:  # fail before any inference
-        check_writable(o, args.overwrite)
+    outputs = [args.output] + [x for x in (args.cityjson, args.obj) if x]
+    inputs = [args.image, sidecar_path(args.image), args.model or DEFAULT_MODEL, args.dem]
+    check_outputs(outputs, args.overwrite, inputs)  # fail before any inference
     with TqdmProgress("tiles", unit="tile", disable=bool(args.quiet)) as bar:
         res = reconstruct(
             args.image,
@@ -113,23 +126,17 @@ def run(args: argparse.Namespace) -> int:
             threads=args.threads,
             tile_overlap_px=args.overlap,
             tta=args.tta,
+            max_tiles=args.max_tiles if args.max_tiles is not None else DEFAULT_MAX_TILES,
             progress=bar,
         )
-    written: List[Path] = []
-    try:
-        res.to_gpkg(args.output, overwrite=args.overwrite)
-        written.append(Path(args.output))
+    # all outputs or none: each is written to a temporary, and all are renamed into place at the end
+    with OutputTransaction(overwrite=args.overwrite) as tx:
+        res.to_gpkg(args.output, overwrite=args.overwrite, absolute_paths=args.record_absolute_paths)
         if args.cityjson:
             res.to_cityjson(args.cityjson, overwrite=args.overwrite)
-            written.append(Path(args.cityjson))
         if args.obj:
             res.to_obj(args.obj, overwrite=args.overwrite)
-            written.append(Path(args.obj))
-    except (MlsbrnError, KeyboardInterrupt):
-        for w in written:  # no partial set of outputs
-            with contextlib.suppress(OSError):
-                w.unlink()
-        raise
+    written: List[Path] = [p for p in tx.committed if p.is_file()]
     v = res.view
     print(
         f"{len(res.buildings)} buildings -> {', '.join(str(w) for w in written)} "
