@@ -43,7 +43,7 @@ def make_source(cfg: TrainConfig):
     if d.kind == "synthetic":
         from .data.synthetic import SyntheticSource
 
-        return SyntheticSource(d.tile_size, cfg.seed, d.styles, d.gsd_m, d.off_nadir_deg)
+        return SyntheticSource(d.tile_size, cfg.seed, d.styles, d.gsd_m, d.off_nadir_deg, d.native_gsd_m)
     from .data.coco import CocoBuildings
 
     ds = CocoBuildings(d.annotations, d.images, d.default_gsd_m)
@@ -153,7 +153,9 @@ def load_model(
     if inference:
         apply_inference_options(cfg.model, inference)
     model = build_model(
-        cfg.model, gsd_m=cfg.data.gsd_m if cfg.data.kind == "synthetic" else cfg.data.default_gsd_m
+        cfg.model,
+        gsd_m=cfg.data.gsd_m if cfg.data.kind == "synthetic" else cfg.data.default_gsd_m,
+        load_pretrained=False,
     )
     model.load_state_dict(st["model"])
     model.cfg_full = cfg  # type: ignore[attr-defined]

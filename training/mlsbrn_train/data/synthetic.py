@@ -7,8 +7,10 @@ drawn from the same seed, so the stream is infinite, reproducible and resumable 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from typing import Sequence, Tuple
 
+import cv2
 import numpy as np
 
 from .sample import BuildingSample, Sample
@@ -47,8 +49,33 @@ def scene_to_sample(scene, name: str = "") -> Sample:
     )
 
 
+def resample(s: Sample, size: int, gsd_m: float) -> Sample:
+    """The sample resized to ``size`` x ``size`` pixels at ``gsd_m`` (the core's resampling of an image to
+    the model GSD: area averaging when shrinking, linear when enlarging); polygons and offsets scaled."""
+    h, w = s.image.shape[:2]
+    if (h, w) == (size, size):
+        return s.copy(gsd_m=gsd_m)
+    f = size / w
+    interp = cv2.INTER_AREA if f < 1 else cv2.INTER_LINEAR
+    img = cv2.resize(s.image, (size, size), interpolation=interp)
+    buildings = [
+        replace(
+            b,
+            footprint=b.footprint * f,
+            roof=None if b.roof is None else b.roof * f,
+            offset_px=None if b.offset_px is None else b.offset_px * f,
+        )
+        for b in s.buildings
+    ]
+    return s.copy(image=img, buildings=buildings, gsd_m=gsd_m)
+
+
 class SyntheticSource:
-    """Callable ``i -> Sample`` rendering scene ``i`` of an infinite seeded sequence."""
+    """Callable ``i -> Sample`` rendering scene ``i`` of an infinite seeded sequence.
+
+    ``native_gsd_m`` (min, max): each scene is rendered at a GSD drawn from it (covering the same ground
+    as the tile) and resampled to ``gsd_m``, as the core resamples a 0.3 or 1.0 m image for a 0.5 m model.
+    """
 
     def __init__(
         self,
@@ -57,23 +84,32 @@ class SyntheticSource:
         styles: Sequence[str] = ("suburb", "midrise"),
         gsd_m: float = 0.6,
         off_nadir_deg: Tuple[float, float] = (10.0, 35.0),
+        native_gsd_m: Sequence[float] = (),
     ) -> None:
         from mlsbrn_geo.synthetic import SceneSpec, render_scene  # imported lazily: generator is optional
 
         self._spec, self._render = SceneSpec, render_scene
         self.tile_size, self.seed = int(tile_size), int(seed)
         self.styles, self.gsd_m, self.off_nadir = tuple(styles), float(gsd_m), tuple(off_nadir_deg)
+        self.native_gsd = tuple(float(g) for g in native_gsd_m) or (self.gsd_m, self.gsd_m)
 
     def spec(self, i: int):
         rng = sample_rng(self.seed, i, 3)
+        seed = int(rng.integers(0, 2**31 - 1))
+        style = str(self.styles[int(rng.integers(0, len(self.styles)))])
+        off_nadir = float(rng.uniform(*self.off_nadir))
+        angle = float(rng.uniform(0.0, 360.0))
+        gsd = float(rng.uniform(*self.native_gsd)) if self.native_gsd[1] > self.native_gsd[0] else self.gsd_m
+        side = max(32, int(round(self.tile_size * self.gsd_m / gsd)))
         return self._spec(
-            size=(self.tile_size, self.tile_size),
-            seed=int(rng.integers(0, 2**31 - 1)),
-            style=str(self.styles[int(rng.integers(0, len(self.styles)))]),
-            gsd_m=self.gsd_m,
-            off_nadir_deg=float(rng.uniform(*self.off_nadir)),
-            offset_angle_deg=float(rng.uniform(0.0, 360.0)),
+            size=(side, side),
+            seed=seed,
+            style=style,
+            gsd_m=gsd,
+            off_nadir_deg=off_nadir,
+            offset_angle_deg=angle,
         )
 
     def __call__(self, i: int) -> Sample:
-        return scene_to_sample(self._render(self.spec(i)), name=f"synthetic-{self.seed}-{i}")
+        s = scene_to_sample(self._render(self.spec(i)), name=f"synthetic-{self.seed}-{i}")
+        return resample(s, self.tile_size, self.gsd_m)

@@ -19,6 +19,7 @@ from mlsbrn_geo import geometry
 
 from ..config import AugmentConfig
 from .sample import BuildingSample, Sample
+from .sensor import sensor_look
 
 PointMap = Callable[[np.ndarray], np.ndarray]
 
@@ -138,7 +139,8 @@ def photometric(s: Sample, rng: np.random.Generator) -> Sample:
 
 
 def augment(s: Sample, cfg: AugmentConfig, rng: np.random.Generator) -> Sample:
-    """Random flips, 90 deg rotations (square tiles), scale jitter and photometric changes."""
+    """Random flips, 90 deg rotations (square tiles), scale jitter, the sensor look
+    (:func:`~mlsbrn_train.data.sensor.sensor_look`) and photometric changes."""
     lo, hi = cfg.scale_jitter
     if hi > lo or lo != 1.0:
         f = float(np.exp(rng.uniform(np.log(lo), np.log(hi))))
@@ -150,6 +152,7 @@ def augment(s: Sample, cfg: AugmentConfig, rng: np.random.Generator) -> Sample:
         s = vflip(s)
     if s.image.shape[0] == s.image.shape[1] and rng.random() < cfg.rot90:
         s = rot90(s, int(rng.integers(1, 4)))
+    s = sensor_look(s, cfg.sensor, rng)
     if rng.random() < cfg.photometric:
         s = photometric(s, rng)
     return s

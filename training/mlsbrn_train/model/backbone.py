@@ -1,4 +1,5 @@
-"""Backbone + FPN factory (torchvision ``BackboneWithFPN``), trained from scratch.
+"""Backbone + FPN factory: torchvision ``BackboneWithFPN`` on a ResNet or a tiny net (from scratch), or
+the ImageNet-pretrained EfficientNet-Lite0 trunk of :mod:`.efficientnet_lite` (``pretrained: true``).
 
 Normalisation: there are no pretrained weights here, so ``FrozenBatchNorm2d`` (torchvision's default,
 meant to freeze ImageNet statistics) would be an identity with random affine parameters, and
@@ -68,9 +69,21 @@ def tiny_backbone(widths: Sequence[int], norm: Callable[[int], nn.Module]) -> nn
 
 
 def build_backbone(
-    name: str, fpn_channels: int, norm: str = "gn", tiny_widths: Sequence[int] = (16, 32, 64, 128)
-) -> BackboneWithFPN:
-    """ResNet-18/34/50 (``weights=None``) or ``tiny`` + FPN with 5 levels ('0'..'3' strides 4..32, 'pool' 64)."""
+    name: str,
+    fpn_channels: int,
+    norm: str = "gn",
+    tiny_widths: Sequence[int] = (16, 32, 64, 128),
+    pretrained: bool = False,
+    frozen_blocks: int = 0,
+) -> nn.Module:
+    """A trunk + FPN with 5 levels ('0'..'3' strides 4..32, 'pool' 64). ResNet-18/34/50 and ``tiny`` are
+    initialised at random; ``efficientnet_lite0`` loads the packaged ImageNet weights when ``pretrained``
+    (its ``norm`` must then be ``frozen_bn``) and freezes its stem and first ``frozen_blocks`` blocks."""
+    if name == "efficientnet_lite0":
+        from .efficientnet_lite import build_lite0_fpn, frozen_bn
+
+        lite_norm = frozen_bn if norm == "frozen_bn" else norm_layer_factory(norm)
+        return build_lite0_fpn(fpn_channels, pretrained, frozen_blocks, lite_norm)
     norm_fn = norm_layer_factory(norm)
     return_layers = {"layer1": "0", "layer2": "1", "layer3": "2", "layer4": "3"}
     if name == "tiny":

@@ -272,14 +272,24 @@ class BuildingRoIHeads(RoIHeads):
 class MLSBRN(nn.Module):
     """The whole network. ``forward(images, targets)`` -> loss dict (training) or per-image results."""
 
-    def __init__(self, cfg: ModelConfig, gsd_m: float = 0.6, normalisation: Optional[Normalisation] = None):
+    def __init__(
+        self,
+        cfg: ModelConfig,
+        gsd_m: float = 0.6,
+        normalisation: Optional[Normalisation] = None,
+        load_pretrained: bool = True,
+    ):
+        """``load_pretrained``: read the packaged trunk weights when ``cfg.pretrained`` (False when a
+        checkpoint supplies every weight anyway)."""
         super().__init__()
         self.cfg = cfg
         self.gsd_m = float(gsd_m)
-        norm = normalisation or Normalisation()
+        norm = normalisation or default_normalisation(cfg.backbone)
         self.register_buffer("pixel_mean", torch.tensor(norm.mean, dtype=torch.float32).view(1, 3, 1, 1))
         self.register_buffer("pixel_std", torch.tensor(norm.std, dtype=torch.float32).view(1, 3, 1, 1))
-        self.backbone = build_backbone(cfg.backbone, cfg.fpn_channels, cfg.norm, cfg.tiny_widths)
+        pretrained = bool(cfg.pretrained and load_pretrained)
+        trunk = (cfg.backbone, cfg.fpn_channels, cfg.norm, cfg.tiny_widths, pretrained, cfg.frozen_blocks)
+        self.backbone = build_backbone(*trunk)
         c = cfg.fpn_channels
         sizes = tuple((float(cfg.anchor_scale * s),) for s in (4, 8, 16, 32, 64))
         anchors = AnchorGenerator(sizes, (tuple(cfg.anchor_ratios),) * len(sizes))
@@ -322,7 +332,7 @@ class MLSBRN(nn.Module):
             else None
         )
         self.offset_field_encoder: Optional[nn.Module] = (
-            build_backbone(cfg.backbone, cfg.fpn_channels, cfg.norm, cfg.tiny_widths)
+            build_backbone(*trunk)
             if cfg.offset_field and cfg.offset_field_encoder
             else None
         )
@@ -522,8 +532,19 @@ class MLSBRN(nn.Module):
         return losses
 
 
-def build_model(cfg: ModelConfig, gsd_m: float = 0.6) -> MLSBRN:
-    return MLSBRN(cfg, gsd_m=gsd_m)
+def default_normalisation(backbone: str) -> Normalisation:
+    """The input normalisation a trunk expects: the Lite checkpoints' ``(x - 127) / 128`` for
+    EfficientNet-Lite (pretrained or not, so that both start alike), ImageNet mean/std otherwise."""
+    if backbone.startswith("efficientnet_lite"):
+        from .efficientnet_lite import LITE_NORMALISATION
+
+        mean, std = LITE_NORMALISATION
+        return Normalisation(mean=list(mean), std=list(std))
+    return Normalisation()
+
+
+def build_model(cfg: ModelConfig, gsd_m: float = 0.6, load_pretrained: bool = True) -> MLSBRN:
+    return MLSBRN(cfg, gsd_m=gsd_m, load_pretrained=load_pretrained)
 
 
 def count_parameters(model: nn.Module) -> int:
