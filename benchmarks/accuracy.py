@@ -28,6 +28,7 @@ from mlsbrn_geo.cli.synth import number_or_range
 from mlsbrn_geo.evaluate import ErrorBudget, FootprintEvaluator
 from mlsbrn_geo.geometry import ANGLE_MODES, ViewGeometry
 from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
+from mlsbrn_geo.synthetic.spec import BANDS, DTYPES
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
 from mlsbrn_geo.tta import TTA_CHOICES
 
@@ -58,6 +59,13 @@ def main(argv=None) -> int:
     p.add_argument("--size", type=int, default=512)
     p.add_argument("--gsd", type=float, default=0.5)
     p.add_argument("--styles", default=",".join(STYLES))
+    p.add_argument(
+        "--bands",
+        default="rgb",
+        choices=BANDS,
+        help="the generator's bands: rgb or one panchromatic band (the core stretches it)",
+    )
+    p.add_argument("--dtype", default="uint8", choices=DTYPES, help="uint8, or uint16 (11-bit values)")
     p.add_argument("--off-nadir", default="5,40", help="range LO,HI, deg")
     p.add_argument("--regularise", default="right_angles")
     p.add_argument(
@@ -110,6 +118,8 @@ def main(argv=None) -> int:
                 style=style,
                 gsd_m=args.gsd,
                 off_nadir_deg=float(rng.uniform(lo, hi)),
+                bands=args.bands,
+                dtype=args.dtype,
             )
             scene = render_scene(spec)
             folder = Path(tmp) / f"scene{i}"
@@ -158,6 +168,8 @@ def main(argv=None) -> int:
         "scenes": args.scenes,
         "size": args.size,
         "gsd_m": args.gsd,
+        "bands": args.bands,
+        "dtype": args.dtype,
         "off_nadir_deg": [lo, hi],
         "first_seed": args.first_seed,
         "score_threshold": args.score_threshold,
