@@ -1,8 +1,13 @@
 """Processing algorithms: thin wrappers that turn QGIS parameters into calls of the core (``mlsbrn_geo``).
 
-The core is imported only inside :meth:`processAlgorithm` (and the dependency check), so the provider
-and its algorithms load and list even when the core is missing; running then fails with the message
-from :mod:`.deps` naming what is missing and the command that installs it.
+Every option comes from the core's :data:`mlsbrn_geo.frontend.RECONSTRUCT_OPTIONS` (the quick dialog
+is built from the same list). The core's compiled dependencies are imported only when an algorithm
+runs, so the provider and its algorithms load and list even when they are missing; running then fails
+with the message from :mod:`.deps` naming what is missing and the command that installs it.
+
+Result layers are registered for loading in :meth:`processAlgorithm` (QGIS keeps only what the
+algorithm's own context registers when it runs in a background thread), with post-processors that
+style them: buildings by height with a 3D extrusion, roofs as outlines.
 """
 
 from __future__ import annotations
@@ -16,6 +21,7 @@ from qgis.core import (
     QgsProcessingContext,
     QgsProcessingException,
     QgsProcessingFeedback,
+    QgsProcessingLayerPostProcessorInterface,
     QgsProcessingOutputNumber,
     QgsProcessingParameterEnum,
     QgsProcessingParameterFile,
@@ -34,31 +40,14 @@ from qgis.core import (
 from . import deps
 from .compat import NUMBER_DOUBLE, VECTOR_ANY, VECTOR_POLYGON, WRITER_NO_ERROR
 
-#: (label shown in QGIS, value passed to ``mlsbrn_geo.api.reconstruct``); the first is the default.
-REGULARISE_OPTIONS: List[Tuple[str, str]] = [
-    ("Right angles", "right_angles"),
-    ("Right angles and diagonals", "right_angles_diagonals"),
-    ("Any angle", "any_angle"),
-    ("None (mask outline, simplified)", "none"),
-]
-FOOTPRINT_SOURCE_OPTIONS: List[Tuple[str, Optional[str]]] = [
-    ("The model's choice", None),
-    ("Footprint head (ROFE)", "rofe"),
-    ("Roof shifted back by its offset", "roof_offset"),
-    ("Roof shifted back by the offset its height implies (needs view angles)", "roof_height"),
-]
-ANGLE_MODE_OPTIONS: List[Tuple[str, str]] = [
-    ("Auto (image metadata if present, else predicted)", "auto"),
-    ("Predicted from the image", "predicted"),
-    ("Image metadata / overrides", "metadata"),
-]
-TTA_OPTIONS: List[Tuple[str, Optional[int]]] = [
-    ("The model's choice", None),
-    ("Off: 1 run per tile (fastest)", 1),
-    ("2 copies: the tile and its half turn", 2),
-    ("4 copies: + both mirrors", 4),
-    ("8 copies: every mirror and quarter turn", 8),
-]
+deps.use_bundled_core()
+try:  # standard library only: importable wherever the core is, even without its compiled dependencies
+    from mlsbrn_geo import frontend
+except ImportError:  # no core at all: the algorithms list and say what to install (canExecute)
+    frontend = None
+
+#: post-processors handed to QGIS (it keeps raw pointers: the Python objects must stay alive)
+_POST_PROCESSORS: List[Any] = []
 
 
 def _tr(text: str) -> str:
@@ -118,10 +107,8 @@ class _MlsbrnAlgorithm(QgsProcessingAlgorithm):
         return _tr(text)
 
     def canExecute(self) -> Tuple[bool, str]:
-        missing = deps.check(import_modules=True)
-        if missing:
-            return False, deps.message(missing)
-        return True, ""
+        state = deps.status()
+        return state.ok, state.text
 
     def _require_dependencies(self) -> None:
         ok, why = self.canExecute()
@@ -176,97 +163,8 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
 
     def initAlgorithm(self, config: Optional[Dict[str, Any]] = None) -> None:
         self.addParameter(QgsProcessingParameterRasterLayer(self.INPUT, _tr("Image (GeoTIFF, RGB)")))
-        self.addParameter(
-            QgsProcessingParameterFile(
-                self.MODEL,
-                _tr("Model (ONNX; empty = embedded default model)"),
-                extension="onnx",
-                optional=True,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterNumber(
-                self.SCORE_THRESHOLD,
-                _tr("Score threshold (empty = the model's)"),
-                type=NUMBER_DOUBLE,
-                optional=True,
-                minValue=0.0,
-                maxValue=1.0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterEnum(
-                self.REGULARISE,
-                _tr("Footprint regularisation"),
-                options=[label for label, _ in REGULARISE_OPTIONS],
-                defaultValue=0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterNumber(
-                self.TOLERANCE,
-                _tr("Regularisation tolerance (m)"),
-                type=NUMBER_DOUBLE,
-                defaultValue=1.0,
-                minValue=0.0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterNumber(
-                self.MIN_AREA,
-                _tr("Minimum footprint area (m²)"),
-                type=NUMBER_DOUBLE,
-                defaultValue=10.0,
-                minValue=0.0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterEnum(
-                self.FOOTPRINT_SOURCE,
-                _tr("Footprint source"),
-                options=[label for label, _ in FOOTPRINT_SOURCE_OPTIONS],
-                defaultValue=0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterEnum(
-                self.ANGLE_MODE,
-                _tr("View angles"),
-                options=[label for label, _ in ANGLE_MODE_OPTIONS],
-                defaultValue=0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterEnum(
-                self.TTA,
-                _tr("Test-time augmentation"),
-                options=[label for label, _ in TTA_OPTIONS],
-                defaultValue=0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterNumber(
-                self.OFF_NADIR,
-                _tr("Off-nadir angle override (degrees from vertical)"),
-                type=NUMBER_DOUBLE,
-                optional=True,
-                minValue=0.0,
-                maxValue=89.0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterNumber(
-                self.SENSOR_AZIMUTH,
-                _tr("Sensor azimuth override (degrees clockwise from north)"),
-                type=NUMBER_DOUBLE,
-                optional=True,
-                minValue=0.0,
-                maxValue=360.0,
-            )
-        )
-        self.addParameter(
-            QgsProcessingParameterRasterLayer(self.DEM, _tr("Terrain model (DEM)"), optional=True)
-        )
+        for option in frontend.RECONSTRUCT_OPTIONS if frontend is not None else ():
+            self.addParameter(_parameter(option))
         output = QgsProcessingParameterVectorDestination(self.OUTPUT, _tr("Buildings"), type=VECTOR_POLYGON)
         output.setSupportsNonFileBasedOutput(False)
         self.addParameter(output)
@@ -281,55 +179,36 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
         )
         self.addOutput(QgsProcessingOutputNumber(self.N_BUILDINGS, _tr("Number of buildings")))
 
-    # -- parameters -> core keyword arguments (runs in the main thread) ---------------------------------
+    # -- layers -> files (the main thread: layers of the project are not thread-safe) -------------------
     def prepareAlgorithm(
         self, parameters: Dict[str, Any], context: QgsProcessingContext, feedback: QgsProcessingFeedback
     ) -> bool:
         self._require_dependencies()
-        image = _gdal_file(self.parameterAsRasterLayer(parameters, self.INPUT, context), "Image")
+        self._image = _gdal_file(self.parameterAsRasterLayer(parameters, self.INPUT, context), "Image")
         model = self.parameterAsFile(parameters, self.MODEL, context) or None
         if model is not None and not os.path.isfile(model):
             raise QgsProcessingException(
-                f"Model file {model} does not exist; choose an .onnx file or leave it empty"
+                f"Model file {model} does not exist; choose an .onnx file or leave Model empty"
             )
+        self._model = model
         dem_layer = self.parameterAsRasterLayer(parameters, self.DEM, context)
-        output = self.parameterAsOutputLayer(parameters, self.OUTPUT, context)
-        if not output.lower().endswith(".gpkg"):
-            raise QgsProcessingException(f"Buildings output {output} must be a GeoPackage (.gpkg)")
-        cityjson = self.parameterAsFileOutput(parameters, self.CITYJSON, context) or None
-        self._run = {
-            "image": image,
-            "output": output,
-            "cityjson": cityjson,
-            "kwargs": {
-                "model": model,
-                "score_threshold": self._optional_number(parameters, self.SCORE_THRESHOLD, context),
-                "regularise": REGULARISE_OPTIONS[self.parameterAsEnum(parameters, self.REGULARISE, context)][
-                    1
-                ],
-                "tolerance_m": self.parameterAsDouble(parameters, self.TOLERANCE, context),
-                "min_area_m2": self.parameterAsDouble(parameters, self.MIN_AREA, context),
-                "footprint_source": FOOTPRINT_SOURCE_OPTIONS[
-                    self.parameterAsEnum(parameters, self.FOOTPRINT_SOURCE, context)
-                ][1],
-                "angle_mode": ANGLE_MODE_OPTIONS[self.parameterAsEnum(parameters, self.ANGLE_MODE, context)][
-                    1
-                ],
-                "tta": TTA_OPTIONS[self.parameterAsEnum(parameters, self.TTA, context)][1],
-                "off_nadir_deg": self._optional_number(parameters, self.OFF_NADIR, context),
-                "sensor_azimuth_deg": self._optional_number(parameters, self.SENSOR_AZIMUTH, context),
-                "dem": _gdal_file(dem_layer, "DEM") if dem_layer is not None else None,
-            },
-        }
+        self._dem = _gdal_file(dem_layer, "DEM") if dem_layer is not None else None
         return True
 
-    def _optional_number(
-        self, parameters: Dict[str, Any], name: str, context: QgsProcessingContext
-    ) -> Optional[float]:
-        value = parameters.get(name)
-        if value is None or value == "":
-            return None
-        return self.parameterAsDouble(parameters, name, context)
+    def _values(self, parameters: Dict[str, Any], context: QgsProcessingContext) -> Dict[str, Any]:
+        """The front-end values of every option (enum indices, numbers, None = empty)."""
+        values: Dict[str, Any] = {self.MODEL: self._model, self.DEM: self._dem}
+        for option in frontend.RECONSTRUCT_OPTIONS:
+            if option.kind == "enum":
+                values[option.name] = self.parameterAsEnum(parameters, option.name, context)
+            elif option.kind == "number":
+                empty = parameters.get(option.name) in (None, "")
+                values[option.name] = (
+                    None
+                    if empty and option.optional
+                    else self.parameterAsDouble(parameters, option.name, context)
+                )
+        return values
 
     # -- the run (may be a background thread) ---------------------------------------------------------
     def processAlgorithm(
@@ -339,25 +218,95 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
         from mlsbrn_geo.errors import Cancelled, MlsbrnError
         from mlsbrn_geo.progress import CancelToken
 
-        run = self._run
+        # here, not in prepareAlgorithm: a background run keeps only the layers its own context registers
+        output = self.parameterAsOutputLayer(parameters, self.OUTPUT, context)
+        if not output.lower().endswith(".gpkg"):
+            raise QgsProcessingException(f"Buildings output {output} must be a GeoPackage (.gpkg)")
+        cityjson = self.parameterAsFileOutput(parameters, self.CITYJSON, context) or None
+        try:
+            kwargs = frontend.reconstruct_kwargs(self._values(parameters, context))
+        except ValueError as exc:
+            raise QgsProcessingException(str(exc)) from None
         progress = _FeedbackProgress(feedback, share=90.0)
         cancel = CancelToken(is_cancelled=feedback.isCanceled)
-        feedback.pushInfo(f"Reconstructing buildings in {run['image']}")
+        feedback.pushInfo(f"Reconstructing buildings in {self._image}")
         try:
-            result = reconstruct(run["image"], progress=progress, cancel=cancel, **run["kwargs"])
+            result = reconstruct(self._image, progress=progress, cancel=cancel, **kwargs)
             cancel.check()  # nothing is written once the user cancelled
             buildings = result.buildings
             feedback.setProgressText(_tr(f"Writing {len(buildings)} buildings"))
-            result.to_gpkg(run["output"], overwrite=True)
-            if run["cityjson"]:
-                result.to_cityjson(run["cityjson"], overwrite=True)
-        except Cancelled as exc:
-            raise QgsProcessingException(_tr(f"Cancelled: {exc}")) from None
+            result.to_gpkg(output, overwrite=True)
+            if cityjson:
+                result.to_cityjson(cityjson, overwrite=True)
+        except Cancelled:
+            # not an error: said once, at info level; QGIS reports the run as cancelled (not failed)
+            feedback.pushInfo(frontend.cancelled_text(output))
+            return {}
         except MlsbrnError as exc:
-            raise QgsProcessingException(str(exc)) from None
+            raise QgsProcessingException(frontend.for_gui(str(exc))) from None
         feedback.setProgress(100.0)
-        feedback.pushInfo(f"{len(buildings)} buildings written to {run['output']}")
-        return {self.OUTPUT: run["output"], self.CITYJSON: run["cityjson"], self.N_BUILDINGS: len(buildings)}
+        feedback.pushInfo(f"{len(buildings)} buildings written to {output}")
+        _load_result_layers(context, output)
+        return {self.OUTPUT: output, self.CITYJSON: cityjson, self.N_BUILDINGS: len(buildings)}
+
+
+def _parameter(option: Any) -> Any:
+    """The QGIS parameter for one of the core's :class:`~mlsbrn_geo.frontend.Option`."""
+    if option.kind == "enum":
+        return QgsProcessingParameterEnum(
+            option.name, _tr(option.label), options=[_tr(label) for label, _ in option.choices],
+            defaultValue=option.default,
+        )  # fmt: skip
+    if option.kind == "number":
+        kwargs: Dict[str, Any] = {"type": NUMBER_DOUBLE, "optional": option.optional}
+        if option.default is not None:
+            kwargs["defaultValue"] = option.default
+        if option.minimum is not None:
+            kwargs["minValue"] = option.minimum
+        if option.maximum is not None:
+            kwargs["maxValue"] = option.maximum
+        return QgsProcessingParameterNumber(option.name, _tr(option.label), **kwargs)
+    if option.kind == "file":
+        return QgsProcessingParameterFile(
+            option.name, _tr(option.label), extension=option.extension, optional=option.optional
+        )
+    if option.kind == "raster":
+        return QgsProcessingParameterRasterLayer(option.name, _tr(option.label), optional=option.optional)
+    raise ValueError(f"option {option.name}: unknown kind {option.kind!r}")
+
+
+class _StylePostProcessor(QgsProcessingLayerPostProcessorInterface):
+    """Styles a result layer once QGIS has loaded it into the project (runs in the main thread)."""
+
+    def __init__(self, role: str) -> None:
+        super().__init__()
+        self.role = role
+
+    def postProcessLayer(self, layer: Any, context: QgsProcessingContext, feedback: Any) -> None:  # noqa: N802
+        from .styling import style_result_layer
+
+        style_result_layer(layer, self.role)
+
+
+def _load_result_layers(context: QgsProcessingContext, output: str) -> None:
+    """When QGIS is to open the output, open each layer of the GeoPackage instead, styled by its role."""
+    if not context.willLoadLayerOnCompletion(output):
+        return
+    layers = dict(context.layersToLoadOnCompletion())
+    details = layers.pop(output)
+    first, default = frontend.RESULT_LAYERS[0]
+    base = details.name or default
+    for layer_name, display in frontend.RESULT_LAYERS:
+        if layer_name == first:
+            name = base
+        else:  # "Roofs" next to "Buildings", "city (roofs)" next to a layer named after its file "city"
+            name = display if base == default else f"{base} ({display.lower()})"
+        entry = QgsProcessingContext.LayerDetails(name, details.project, details.outputName)
+        post = _StylePostProcessor(layer_name)
+        _POST_PROCESSORS.append(post)
+        entry.setPostProcessor(post)
+        layers[f"{output}|layername={layer_name}"] = entry
+    context.setLayersToLoadOnCompletion(layers)
 
 
 class EvaluateAlgorithm(_MlsbrnAlgorithm):
@@ -453,7 +402,7 @@ class EvaluateAlgorithm(_MlsbrnAlgorithm):
                 with atomic_path(self._report, overwrite=True) as tmp:
                     tmp.write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
         except MlsbrnError as exc:
-            raise QgsProcessingException(str(exc)) from None
+            raise QgsProcessingException(frontend.for_gui(str(exc))) from None
         results: Dict[str, Any] = {self.REPORT: self._report}
         for key, label, path in self.METRICS:
             value: Any = summary
@@ -476,6 +425,7 @@ class _FeedbackProgress:
     def __call__(self, done: int, total: int, message: str = "") -> None:
         if total > 0:
             self._feedback.setProgress(self._share * min(done, total) / total)
-        if message and message != self._message:
-            self._message = message
-            self._feedback.setProgressText(message)
+        text = frontend.progress_text(done, total, message)
+        if text and text != self._message:
+            self._message = text
+            self._feedback.setProgressText(text)

@@ -1,182 +1,102 @@
-"""Which of the Python packages the plugin needs are missing from QGIS's Python, and how to install them.
+"""The core (``mlsbrn_geo``) for the plugin: the copy inside the plugin zip first, and what QGIS's Python lacks.
 
-This module imports nothing from QGIS or from the core, so that it works (and can be tested) in any
-Python. The plugin never installs anything itself: it shows :func:`install_command` to the user.
+Imports nothing from QGIS, and from the core only its standard-library module :mod:`mlsbrn_geo.deps`, so
+that it works (and says what is missing) in a QGIS whose Python lacks the core's compiled dependencies.
+The plugin never installs anything itself: it shows the command (whole, copyable).
 """
 
 from __future__ import annotations
 
-import importlib
 import importlib.util
 import os
-import shutil
 import sys
-import sysconfig
 from dataclasses import dataclass
-from typing import List, Optional, Sequence, Tuple
+from types import ModuleType
+from typing import List, Optional
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+#: where ``qgis_plugin/build_zip.py`` puts the pure-Python core inside the plugin
+BUNDLED_CORE = os.path.join(HERE, "core")
+#: a checkout of the project, when the plugin is run from one (``qgis_plugin/mlsbrn`` in it)
+CHECKOUT = os.path.dirname(os.path.dirname(HERE))
 
 
 @dataclass(frozen=True)
-class Requirement:
-    """One Python package the plugin needs: its import name, pip name and (on Debian/Ubuntu) apt name."""
+class Status:
+    """What keeps the plugin from running: the unusable packages (``"name (why)"``), the message, the command."""
 
-    module: str
-    pip: str
-    apt: Optional[str] = None
-    min_version: Optional[Tuple[int, ...]] = None
+    missing: List[str]
+    text: str = ""
+    command: str = ""
 
-
-@dataclass(frozen=True)
-class Missing:
-    """A requirement that cannot be used, and why (``not installed``, a too-old version, an import error)."""
-
-    requirement: Requirement
-    reason: str
-
-    def __str__(self) -> str:
-        return f"{self.requirement.module} ({self.reason})"
+    @property
+    def ok(self) -> bool:
+        return not self.missing
 
 
-#: What the core (``mlsbrn_geo``) needs at run time, in the order the message lists them. The
-#: geospatial stack comes from the operating system where it can (Debian's GDAL bindings), the rest from pip.
-REQUIREMENTS: Tuple[Requirement, ...] = (
-    Requirement("mlsbrn_geo", "mlsbrn-geo"),
-    Requirement("onnxruntime", "onnxruntime"),
-    Requirement("numpy", "numpy", "python3-numpy", (1, 24)),
-    Requirement("shapely", "shapely>=2.0", "python3-shapely", (2, 0)),
-    Requirement("rasterio", "rasterio", "python3-rasterio", (1, 3)),
-    Requirement("pyproj", "pyproj", "python3-pyproj", (3, 4)),
-    Requirement("geopandas", "geopandas", "python3-geopandas", (0, 12)),
-    Requirement("cv2", "opencv-python-headless", "python3-opencv"),
-    Requirement("tqdm", "tqdm", "python3-tqdm"),
-)
-
-
-def _version_tuple(text: str) -> Tuple[int, ...]:
-    parts = []
-    for piece in text.split("."):
-        digits = "".join(ch for ch in piece if ch.isdigit())
-        if not digits:
-            break
-        parts.append(int(digits))
-        if len(digits) != len(piece):
-            break
-    return tuple(parts)
-
-
-def check(requirements: Sequence[Requirement] = REQUIREMENTS, import_modules: bool = False) -> List[Missing]:
-    """Return the requirements that are missing or unusable.
-
-    With ``import_modules=False`` only presence is checked (cheap: at QGIS start-up). With ``True``
-    every module is imported, which also catches broken installs (e.g. numpy 2 under GDAL built for
-    numpy 1: "numpy.dtype size changed") and too-old versions.
-    """
-    missing: List[Missing] = []
-    for req in requirements:
-        try:
-            found = importlib.util.find_spec(req.module) is not None
-        except (ImportError, ValueError):
-            found = False
-        if not found:
-            missing.append(Missing(req, "not installed"))
-            continue
-        if not import_modules:
-            continue
-        try:
-            module = importlib.import_module(req.module)
-        except Exception as exc:  # any failure to import makes the package unusable
-            first_line = (str(exc).strip().splitlines() or [type(exc).__name__])[0]
-            missing.append(Missing(req, f"import failed: {first_line}"))
-            continue
-        if req.min_version is not None:
-            version = str(getattr(module, "__version__", "0"))
-            if _version_tuple(version) < req.min_version:
-                wanted = ".".join(str(v) for v in req.min_version)
-                missing.append(Missing(req, f"version {version} is older than {wanted}"))
-    return missing
-
-
-def python_executable() -> str:
-    """The command that runs QGIS's own Python (inside QGIS, ``sys.executable`` may be the QGIS binary)."""
-    exe = sys.executable or ""
-    if os.path.basename(exe).lower().startswith("python"):
-        return exe
-    if os.name == "nt":
-        candidate = os.path.join(sys.exec_prefix, "python.exe")
-        return candidate if os.path.exists(candidate) else "python"
-    candidate = os.path.join(sys.exec_prefix, "bin", "python3")
-    return candidate if os.path.exists(candidate) else "python3"
-
-
-def _in_virtualenv() -> bool:
-    return sys.prefix != getattr(sys, "base_prefix", sys.prefix)
-
-
-def _externally_managed() -> bool:
-    """True for an OS-managed Python (PEP 668, e.g. Debian 12) where pip needs an explicit opt-in."""
-    if _in_virtualenv():
+def use_bundled_core() -> bool:
+    """Put the core shipped inside the plugin first on ``sys.path``; False when the plugin has none."""
+    if not os.path.isdir(os.path.join(BUNDLED_CORE, "mlsbrn_geo")):
         return False
-    stdlib = sysconfig.get_paths().get("stdlib", "")
-    return bool(stdlib) and os.path.exists(os.path.join(stdlib, "EXTERNALLY-MANAGED"))
+    if BUNDLED_CORE not in sys.path:
+        sys.path.insert(0, BUNDLED_CORE)
+    return True
 
 
-def _numpy_major() -> Optional[int]:
+def _core_deps() -> Optional[ModuleType]:
+    use_bundled_core()
     try:
-        from importlib.metadata import version
-
-        return _version_tuple(version("numpy"))[0]
-    except Exception:
+        from mlsbrn_geo import deps
+    except ImportError:
         return None
+    return deps
 
 
-def _quote(arg: str) -> str:
-    if all(ch.isalnum() or ch in "-_./=:" for ch in arg):
-        return arg
-    return f'"{arg}"'
+def _checkout_deps() -> Optional[ModuleType]:
+    """``mlsbrn_geo/deps.py`` of the checkout the plugin runs from, loaded alone (it is standard library only)."""
+    path = os.path.join(CHECKOUT, "mlsbrn_geo", "deps.py")
+    if not os.path.isfile(os.path.join(CHECKOUT, "pyproject.toml")) or not os.path.isfile(path):
+        return None
+    spec = importlib.util.spec_from_file_location("_mlsbrn_checkout_deps", path)
+    if spec is None or spec.loader is None:
+        return None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
 
 
-def install_command(missing: Sequence[Missing], use_apt: Optional[bool] = None) -> str:
-    """The one shell command that installs everything in ``missing`` into QGIS's Python ("" if nothing).
+def status() -> Status:
+    """Import-check every package the core needs (the same answer for the message bar, dialog and algorithms)."""
+    deps = _core_deps()
+    if deps is None:
+        return _core_missing()
+    missing = deps.check(import_modules=True)
+    text = deps.message(missing)
+    return Status([str(m) for m in missing], text, deps.command_of(text))
 
-    On a Debian/Ubuntu system Python (``apt-get`` present, not a virtualenv) the geospatial packages
-    come from apt (pip wheels of rasterio/GDAL would clash with QGIS's own GDAL); everything else
-    comes from pip, with ``numpy<2`` pinned where numpy 1 is installed so pip cannot replace it.
-    """
-    if not missing:
-        return ""
-    if use_apt is None:
-        use_apt = (
-            sys.platform.startswith("linux") and shutil.which("apt-get") is not None and not _in_virtualenv()
+
+def _core_missing() -> Status:
+    what = "mlsbrn_geo (not installed)"
+    checkout = _checkout_deps()
+    if checkout is None:
+        text = (
+            "MLS-BRN 3D Buildings cannot run: its core (the Python package mlsbrn_geo) is neither inside "
+            f"the plugin nor in QGIS's Python ({sys.exec_prefix}). Install the plugin from its zip "
+            "(Plugins > Manage and Install Plugins > Install from ZIP): the zip contains the core. Build it "
+            "in a checkout of mlsbrn-geo with: python3 qgis_plugin/build_zip.py"
         )
-
-    # apt only for packages that are absent: a too-old or broken apt package is replaced from pip
-    def from_apt(m: Missing) -> bool:
-        return bool(use_apt and m.requirement.apt and m.reason == "not installed")
-
-    apt = [m.requirement.apt for m in missing if from_apt(m)]
-    pip = [m.requirement.pip for m in missing if not from_apt(m)]
-    commands = []
-    if apt:
-        commands.append("sudo apt-get install -y " + " ".join(apt))
-    if pip:
-        args = [python_executable(), "-m", "pip", "install"]
-        if not _in_virtualenv():
-            args.append("--user")
-        if _externally_managed():
-            args.append("--break-system-packages")
-        if _numpy_major() == 1 and "numpy" not in pip:
-            args.append("numpy<2")
-        args.extend(pip)
-        commands.append(" ".join(_quote(a) for a in args))
-    return " && ".join(commands)
-
-
-def message(missing: Sequence[Missing]) -> str:
-    """A user-facing text: what is missing and the command that installs it."""
-    if not missing:
-        return ""
-    what = ", ".join(str(m) for m in missing)
-    return (
-        f"MLS-BRN 3D Buildings cannot run: missing from QGIS's Python: {what}. "
-        f"Install with: {install_command(missing)} — then restart QGIS."
+        return Status([what], text, "")
+    python = checkout.python_executable()
+    others = checkout.check(import_modules=True)
+    commands = [checkout.pip_command([CHECKOUT], python, no_deps=True)]
+    if others:
+        commands.append(checkout.install_command(others, python=python))
+    command = " && ".join(commands)
+    listed = ", ".join([what, *(str(m) for m in others)])
+    text = (
+        f"MLS-BRN 3D Buildings cannot run: missing from QGIS's Python ({python}): {listed}. "
+        "Install them with this command (the core from this checkout; or install the plugin from its zip, "
+        f"which contains the core), then restart QGIS:\n{command}"
     )
+    return Status([what, *(str(m) for m in others)], text, command)

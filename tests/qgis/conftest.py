@@ -51,13 +51,18 @@ def qgis_app(tmp_path_factory: pytest.TempPathFactory) -> Any:
 
 
 class FakeMessageBar:
-    """Records what the plugin pushes to QGIS's message bar."""
+    """Records what the plugin pushes to QGIS's message bar (texts, and the message widgets themselves)."""
 
     def __init__(self) -> None:
         self.messages: List[Tuple[str, str, Any]] = []
+        self.items: List[Any] = []
 
     def pushMessage(self, title: str, text: str, level: Any = 0, duration: int = -1) -> None:  # noqa: N802
         self.messages.append((title, text, level))
+
+    def pushWidget(self, item: Any, level: Any = 0, duration: int = 0) -> None:  # noqa: N802
+        self.items.append(item)
+        self.messages.append((item.title(), item.text(), level))
 
 
 class FakeIface:

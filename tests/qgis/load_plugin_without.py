@@ -3,8 +3,11 @@
     python load_plugin_without.py PLUGINS_DIR MODULE [MODULE...]
 
 Hidden modules behave as not installed (a meta-path finder raises ModuleNotFoundError for them).
-Prints one JSON object: whether the plugin started, what it pushed to the message bar and the
-Processing log, and what running its algorithm said. Used by test_missing_dependencies.py.
+``sys.executable`` is set to a pyenv-like shim of another Python first (what QGIS can have), so the
+message must name the interpreter from ``sys.exec_prefix``. Prints one JSON object: whether the plugin
+started, what it pushed to the message bar (texts and buttons) and the log, what the dialog shows, what
+the copy button puts on the clipboard, and what running its algorithm said. Used by
+test_missing_dependencies.py.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ class _Hide:
 
 
 sys.meta_path.insert(0, _Hide())
+SHIM = os.path.join(tempfile.gettempdir(), ".pyenv", "shims", "python3")
+sys.executable = SHIM
 os.environ.setdefault("QT_QPA_PLATFORM", "offscreen")
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))  # conftest.FakeIface
 sys.path.insert(0, sys.argv[1])
@@ -40,7 +45,7 @@ Processing.initialize()
 import processing  # noqa: E402
 import qgis.utils  # noqa: E402
 from conftest import FakeIface  # noqa: E402
-from qgis.PyQt.QtWidgets import QDialogButtonBox  # noqa: E402
+from qgis.PyQt.QtWidgets import QApplication, QDialogButtonBox, QPushButton  # noqa: E402
 
 logged = []
 QgsApplication.messageLog().messageReceived.connect(lambda text, tag, level: logged.append([tag, text]))
@@ -49,9 +54,22 @@ loaded = qgis.utils.loadPlugin("mlsbrn")
 started = qgis.utils.startPlugin("mlsbrn")
 QgsApplication.processEvents()
 plugin = qgis.utils.plugins["mlsbrn"]
+bar_items = qgis.utils.iface.bar.items
+buttons = [b.text() for item in bar_items for b in item.findChildren(QPushButton)]
+clipboard = {}
+for item in bar_items:
+    for button in item.findChildren(QPushButton):
+        if button.text() == "Copy install command":
+            QApplication.clipboard().clear()
+            button.click()
+            clipboard["bar"] = QApplication.clipboard().text()
 plugin.show_dialog()  # what the toolbar button does
+QApplication.clipboard().clear()
+plugin.dialog.copy_button.click()
+clipboard["dialog"] = QApplication.clipboard().text()
 dialog = {
     "problem": plugin.dialog.problem_label.text() if not plugin.dialog.problem_label.isHidden() else "",
+    "command": plugin.dialog.command_edit.text() if not plugin.dialog.command_row.isHidden() else "",
     "run_enabled": plugin.dialog.buttons.button(QDialogButtonBox.StandardButton.Ok).isEnabled(),
 }
 alg = QgsApplication.processingRegistry().algorithmById("mlsbrn:reconstruct")
@@ -76,7 +94,7 @@ feedback = _Feedback()
 try:
     processing.run("mlsbrn:reconstruct", {"INPUT": image, "OUTPUT": "TEMPORARY_OUTPUT"}, feedback=feedback)
 except QgsProcessingException as exc:
-    run_error = " ".join([str(exc), *feedback.errors])
+    run_error = [str(exc), *feedback.errors]
 print(
     json.dumps(
         {
@@ -84,6 +102,11 @@ print(
             "started": started,
             "hidden_importable": [m for m in HIDDEN if m in sys.modules],
             "message_bar": [text for _, text, _ in qgis.utils.iface.bar.messages],
+            "bar_buttons": buttons,
+            "clipboard": clipboard,
+            "state": [plugin.state.missing, plugin.state.command],
+            "exec_prefix": sys.exec_prefix,
+            "shim": SHIM,
             "log": [text for tag, text in logged if tag == "MLS-BRN"],
             "can_execute": can_execute,
             "dialog": dialog,

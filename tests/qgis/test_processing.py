@@ -34,6 +34,7 @@ class RecordingFeedback:
                 self.progress = []
                 self.errors = []
                 self.texts = []
+                self.infos = []
                 self.progressChanged.connect(self._on_progress)
 
             def _on_progress(self, value):
@@ -47,6 +48,10 @@ class RecordingFeedback:
             def setProgressText(self, text):  # noqa: N802
                 self.texts.append(text)
                 super().setProgressText(text)
+
+            def pushInfo(self, info):  # noqa: N802
+                self.infos.append(info)
+                super().pushInfo(info)
 
         return _Feedback()
 
@@ -156,28 +161,48 @@ def test_parameters_reach_the_core(plugin, scene, tmp_path):
             },
             feedback,
         )
-    assert "angle_mode='metadata'" in _error_text(raised, feedback)  # the core's message reaches the user
+    text = _error_text(raised, feedback)  # the core's message reaches the user, in QGIS's words
+    assert "'View angles' = 'Image metadata / overrides'" in text and "set 'Off-nadir angle override" in text
+    assert "angle_mode" not in text and "--off-nadir" not in text
     assert not (tmp_path / "c.gpkg").exists()
 
 
 def test_cancel_mid_run_stops_early_and_leaves_no_output(plugin, scene, tmp_path):
     from oracle import tile_repeated
-    from qgis.core import QgsProcessingException
 
     big = tile_repeated(scene.image, tmp_path / "big.tif", 6)  # many tiles
     out = tmp_path / "cancelled.gpkg"
     cityjson = tmp_path / "cancelled.city.json"
     feedback = RecordingFeedback(cancel_after_progress=0.0)  # cancel once the first tile is done
-    with pytest.raises(QgsProcessingException) as raised:
-        _run(
-            "mlsbrn:reconstruct",
-            {"INPUT": str(big), "MODEL": str(scene.model), "OUTPUT": str(out), "CITYJSON": str(cityjson)},
-            feedback,
-        )
+    results = _run(
+        "mlsbrn:reconstruct",
+        {"INPUT": str(big), "MODEL": str(scene.model), "OUTPUT": str(out), "CITYJSON": str(cityjson)},
+        feedback,
+    )
     assert feedback.isCanceled()
     assert 0 < max(feedback.progress) < 50.0, feedback.progress  # stopped after a tile or two
-    assert "Cancelled" in _error_text(raised, feedback)
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["big.tif"]  # no output, no temporary file
+    assert results == {}  # no outputs ...
+    assert not feedback.errors  # ... and not an error: said once, as information
+    assert [i for i in feedback.infos if "cancelled" in i] == [
+        f"Reconstruction cancelled ({out} was not written)."
+    ]
+    left = sorted(p.name for p in tmp_path.iterdir() if not p.name.endswith(".aux.xml"))  # GDAL notes
+    assert left == ["big.tif"]  # no output, no temporary file
+
+
+def test_progress_text_names_tiles_and_buildings(plugin, scene, tmp_path):
+    from oracle import tile_repeated
+
+    big = tile_repeated(scene.image, tmp_path / "big.tif", 2)
+    feedback = RecordingFeedback()
+    _run(
+        "mlsbrn:reconstruct",
+        {"INPUT": str(big), "MODEL": str(scene.model), "OUTPUT": str(tmp_path / "o.gpkg")},
+        feedback,
+    )
+    tiles = [t for t in feedback.texts if t.startswith("tile ")]
+    assert tiles and all(" of " in t and t.endswith("buildings so far") for t in tiles), feedback.texts
+    assert feedback.texts[0].endswith("tiles to run")
 
 
 def test_bad_model_file_is_a_clear_error(plugin, scene, tmp_path):
