@@ -160,6 +160,14 @@ def numpy_major() -> Optional[int]:
         return None
 
 
+def has_pip() -> bool:
+    """True when this Python can run ``-m pip``."""
+    try:
+        return importlib.util.find_spec("pip") is not None
+    except (ImportError, ValueError):
+        return False
+
+
 def quote(arg: str) -> str:
     """Quote one shell argument where needed (the same quoting works in bash and Windows cmd)."""
     if arg and all(ch.isalnum() or ch in "-_./=:\\" for ch in arg):
@@ -201,6 +209,8 @@ def install_command(
 
     apt = [m.requirement.apt or "" for m in missing if from_apt(m)]
     pip = [m.requirement.pip for m in missing if not from_apt(m)]
+    if pip and use_apt and not has_pip():  # Debian's Python has no pip until python3-pip is installed
+        apt.append("python3-pip")
     commands = []
     if apt:
         commands.append("sudo apt-get install -y " + " ".join(apt))

@@ -1,10 +1,13 @@
 """Build the plugin archive that QGIS's "Plugins > Manage and Install Plugins > Install from ZIP" accepts.
 
-    python qgis_plugin/build_zip.py [--output dist/mlsbrn-qgis-0.1.0.zip]
+    python3 qgis_plugin/build_zip.py [--output dist/mlsbrn-qgis-0.2.0.zip]
 
 The archive holds one top-level folder ``mlsbrn/`` (the plugin's name in the profile's plugins folder)
-with the sources, metadata, icon and licence; caches and editor files are left out. Only the standard
-library is used, so any Python 3 builds it.
+with the sources, metadata, icon and licence, and the project's pure-Python core ``mlsbrn_geo`` (with
+its embedded default model and sample) in ``mlsbrn/core/``: the zip is all a QGIS user needs of this
+project; only compiled packages QGIS's Python lacks (onnxruntime, shapely 2) are installed separately,
+with the command the plugin shows. Caches and editor files are left out. Only the standard library is
+used, so any Python 3 builds it.
 """
 
 from __future__ import annotations
@@ -18,6 +21,9 @@ from typing import List, Optional
 
 HERE = Path(__file__).resolve().parent
 PLUGIN_DIR = HERE / "mlsbrn"
+CORE_DIR = HERE.parent / "mlsbrn_geo"
+#: the core's folder inside the plugin (``mlsbrn/deps.py`` puts it on ``sys.path``)
+CORE_ARCDIR = "core"
 REQUIRED_METADATA = (
     "name",
     "qgisMinimumVersion",
@@ -57,19 +63,34 @@ def plugin_files(plugin_dir: Path = PLUGIN_DIR) -> List[Path]:
     return files
 
 
-def build_zip(output: Optional[Path] = None, plugin_dir: Path = PLUGIN_DIR) -> Path:
-    """Write the archive (atomically: a temporary file renamed into place) and return its path."""
+def build_zip(
+    output: Optional[Path] = None, plugin_dir: Path = PLUGIN_DIR, core_dir: Optional[Path] = CORE_DIR
+) -> Path:
+    """Write the archive (atomically: a temporary file renamed into place) and return its path.
+
+    ``core_dir``: the ``mlsbrn_geo`` package to ship inside the plugin (None: the plugin alone).
+    """
     metadata = read_metadata(plugin_dir)
     version = metadata.get("general", "version")
     if output is None:
         output = HERE.parent / "dist" / f"{plugin_dir.name}-qgis-{version}.zip"
     output = Path(output)
+    entries = [
+        (path, f"{plugin_dir.name}/{path.relative_to(plugin_dir).as_posix()}")
+        for path in plugin_files(plugin_dir)
+    ]
+    if core_dir is not None:
+        if not (core_dir / "__init__.py").is_file():
+            raise SystemExit(f"error: {core_dir} is not the mlsbrn_geo package")
+        prefix = f"{plugin_dir.name}/{CORE_ARCDIR}/{core_dir.name}"
+        entries += [
+            (path, f"{prefix}/{path.relative_to(core_dir).as_posix()}") for path in plugin_files(core_dir)
+        ]
     output.parent.mkdir(parents=True, exist_ok=True)
     tmp = output.with_name(f".{output.name}.part")
     try:
         with zipfile.ZipFile(tmp, "w", compression=zipfile.ZIP_DEFLATED) as archive:
-            for path in plugin_files(plugin_dir):
-                arcname = f"{plugin_dir.name}/{path.relative_to(plugin_dir).as_posix()}"
+            for path, arcname in entries:
                 info = zipfile.ZipInfo(arcname, date_time=(2024, 1, 1, 0, 0, 0))
                 info.compress_type = zipfile.ZIP_DEFLATED
                 info.external_attr = 0o644 << 16
@@ -86,8 +107,11 @@ def main(argv: Optional[List[str]] = None) -> int:
     parser.add_argument(
         "--output", "-o", type=Path, help="archive path (default: dist/mlsbrn-qgis-VERSION.zip)"
     )
+    parser.add_argument(
+        "--without-core", action="store_true", help="the plugin alone (the core then comes from pip)"
+    )
     args = parser.parse_args(argv)
-    path = build_zip(args.output)
+    path = build_zip(args.output, core_dir=None if args.without_core else CORE_DIR)
     print(path)
     return 0
 

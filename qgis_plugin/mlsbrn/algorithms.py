@@ -17,6 +17,8 @@ import uuid
 from typing import Any, Dict, List, Optional, Tuple
 
 from qgis.core import (
+    Qgis,
+    QgsApplication,
     QgsProcessingAlgorithm,
     QgsProcessingContext,
     QgsProcessingException,
@@ -54,13 +56,35 @@ def _tr(text: str) -> str:
     return text
 
 
+def _in_qgis_process() -> bool:
+    app = QgsApplication.instance()
+    return app is not None and app.platform() == "qgis_process"
+
+
+def _error(text: str) -> QgsProcessingException:
+    """The exception that reports ``text``; in ``qgis_process``, said once.
+
+    qgis_process (3.22) echoes every critical log message on stderr, and QGIS both logs a failed run's
+    exception and logs what ``reportError`` prints, so each error came out three times. qgis_process runs
+    one algorithm and exits: here, as the run fails, its echo of the log is detached, and the error is
+    printed once (``ERROR:`` ...) by its feedback.
+    """
+    if _in_qgis_process():
+        signal = QgsApplication.messageLog().messageReceived[str, str, Qgis.MessageLevel]
+        try:
+            signal.disconnect()
+        except TypeError:  # nothing connected (any more)
+            pass
+    return QgsProcessingException(text)
+
+
 def _gdal_file(layer: Optional[QgsRasterLayer], what: str) -> str:
     """The file behind a GDAL raster layer, or a clear error."""
     if layer is None:
-        raise QgsProcessingException(f"{what}: no raster layer given")
+        raise _error(f"{what}: no raster layer given")
     source = layer.source().split("|")[0]
     if layer.providerType() != "gdal" or not os.path.isfile(source):
-        raise QgsProcessingException(
+        raise _error(
             f"{what} '{layer.name()}' is not a raster file on disk (provider {layer.providerType()}, "
             f"source {layer.source()!r}); save it as a GeoTIFF first (Export > Save As...)"
         )
@@ -71,7 +95,7 @@ def _vector_file(layer: Optional[QgsVectorLayer], what: str, context: QgsProcess
     """A vector file the core can read for ``layer``: the layer's own file when it is a plain file (or
     its ``buildings`` layer), else a copy of the layer's features in a temporary GeoPackage."""
     if layer is None:
-        raise QgsProcessingException(f"{what}: no vector layer given")
+        raise _error(f"{what}: no vector layer given")
     parts = QgsProviderRegistry.instance().decodeUri(layer.providerType(), layer.source())
     path = parts.get("path") or ""
     sublayer = parts.get("layerName") or ""
@@ -90,7 +114,7 @@ def _vector_file(layer: Optional[QgsVectorLayer], what: str, context: QgsProcess
     options.layerName = "buildings"
     error = QgsVectorFileWriter.writeAsVectorFormatV3(layer, copy, context.transformContext(), options)
     if error[0] != WRITER_NO_ERROR:
-        raise QgsProcessingException(f"{what} '{layer.name()}' could not be copied to {copy}: {error[1]}")
+        raise _error(f"{what} '{layer.name()}' could not be copied to {copy}: {error[1]}")
     return copy
 
 
@@ -113,7 +137,7 @@ class _MlsbrnAlgorithm(QgsProcessingAlgorithm):
     def _require_dependencies(self) -> None:
         ok, why = self.canExecute()
         if not ok:
-            raise QgsProcessingException(why)
+            raise _error(why)
 
 
 class ReconstructAlgorithm(_MlsbrnAlgorithm):
@@ -187,9 +211,7 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
         self._image = _gdal_file(self.parameterAsRasterLayer(parameters, self.INPUT, context), "Image")
         model = self.parameterAsFile(parameters, self.MODEL, context) or None
         if model is not None and not os.path.isfile(model):
-            raise QgsProcessingException(
-                f"Model file {model} does not exist; choose an .onnx file or leave Model empty"
-            )
+            raise _error(f"Model file {model} does not exist; choose an .onnx file or leave Model empty")
         self._model = model
         dem_layer = self.parameterAsRasterLayer(parameters, self.DEM, context)
         self._dem = _gdal_file(dem_layer, "DEM") if dem_layer is not None else None
@@ -221,12 +243,12 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
         # here, not in prepareAlgorithm: a background run keeps only the layers its own context registers
         output = self.parameterAsOutputLayer(parameters, self.OUTPUT, context)
         if not output.lower().endswith(".gpkg"):
-            raise QgsProcessingException(f"Buildings output {output} must be a GeoPackage (.gpkg)")
+            raise _error(f"Buildings output {output} must be a GeoPackage (.gpkg)")
         cityjson = self.parameterAsFileOutput(parameters, self.CITYJSON, context) or None
         try:
             kwargs = frontend.reconstruct_kwargs(self._values(parameters, context))
         except ValueError as exc:
-            raise QgsProcessingException(str(exc)) from None
+            raise _error(str(exc)) from None
         progress = _FeedbackProgress(feedback, share=90.0)
         cancel = CancelToken(is_cancelled=feedback.isCanceled)
         feedback.pushInfo(f"Reconstructing buildings in {self._image}")
@@ -234,7 +256,7 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
             result = reconstruct(self._image, progress=progress, cancel=cancel, **kwargs)
             cancel.check()  # nothing is written once the user cancelled
             buildings = result.buildings
-            feedback.setProgressText(_tr(f"Writing {len(buildings)} buildings"))
+            progress.say(_tr(f"Writing {len(buildings)} buildings"))
             result.to_gpkg(output, overwrite=True)
             if cityjson:
                 result.to_cityjson(cityjson, overwrite=True)
@@ -243,7 +265,7 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
             feedback.pushInfo(frontend.cancelled_text(output))
             return {}
         except MlsbrnError as exc:
-            raise QgsProcessingException(frontend.for_gui(str(exc))) from None
+            raise _error(frontend.for_gui(str(exc))) from None
         feedback.setProgress(100.0)
         feedback.pushInfo(f"{len(buildings)} buildings written to {output}")
         _load_result_layers(context, output)
@@ -402,7 +424,7 @@ class EvaluateAlgorithm(_MlsbrnAlgorithm):
                 with atomic_path(self._report, overwrite=True) as tmp:
                     tmp.write_text(json.dumps(summary, indent=2, default=float), encoding="utf-8")
         except MlsbrnError as exc:
-            raise QgsProcessingException(frontend.for_gui(str(exc))) from None
+            raise _error(frontend.for_gui(str(exc))) from None
         results: Dict[str, Any] = {self.REPORT: self._report}
         for key, label, path in self.METRICS:
             value: Any = summary
@@ -415,17 +437,30 @@ class EvaluateAlgorithm(_MlsbrnAlgorithm):
 
 
 class _FeedbackProgress:
-    """A core progress callback (done, total, message) that drives a QGIS feedback object (0..share %)."""
+    """A core progress callback (done, total, message) that drives a QGIS feedback object (0..share %).
+
+    The text is the core's readable progress (``tile 3 of 12: 1013 buildings so far``); in qgis_process,
+    whose progress dots (``0...10...20``) end without a new line, it starts on a line of its own.
+    """
 
     def __init__(self, feedback: QgsProcessingFeedback, share: float = 100.0) -> None:
         self._feedback = feedback
         self._share = share
         self._message = ""
+        self._console = _in_qgis_process()
+        self._dots = False  # progress drawn since the last text
 
     def __call__(self, done: int, total: int, message: str = "") -> None:
         if total > 0:
-            self._feedback.setProgress(self._share * min(done, total) / total)
+            value = self._share * min(done, total) / total
+            self._dots = self._dots or value > 0
+            self._feedback.setProgress(value)
         text = frontend.progress_text(done, total, message)
         if text and text != self._message:
-            self._message = text
-            self._feedback.setProgressText(text)
+            self.say(text)
+
+    def say(self, text: str) -> None:
+        """Show ``text`` as the progress text."""
+        self._message = text
+        self._feedback.setProgressText(f"\n{text}" if self._console and self._dots else text)
+        self._dots = False

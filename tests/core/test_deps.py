@@ -76,6 +76,7 @@ def test_install_command_uses_apt_for_absent_os_packages_and_pip_for_the_rest(mo
     monkeypatch.setattr(deps, "numpy_major", lambda: 1)
     monkeypatch.setattr(deps, "in_virtualenv", lambda: False)
     monkeypatch.setattr(deps, "externally_managed", lambda: True)
+    monkeypatch.setattr(deps, "has_pip", lambda: True)
     missing = [
         deps.Missing(deps.Requirement("onnxruntime", "onnxruntime"), "not installed"),
         deps.Missing(deps.Requirement("rasterio", "rasterio", "python3-rasterio"), "not installed"),
@@ -89,6 +90,9 @@ def test_install_command_uses_apt_for_absent_os_packages_and_pip_for_the_rest(mo
     assert pip_part == (
         '/usr/bin/python3 -m pip install --user --break-system-packages "numpy<2" onnxruntime "shapely>=2.0,<2.1"'
     )
+    monkeypatch.setattr(deps, "has_pip", lambda: False)  # Debian without python3-pip
+    apt_part = deps.install_command(missing, use_apt=True, python="/usr/bin/python3").split(" && ")[0]
+    assert apt_part == "sudo apt-get install -y python3-rasterio python3-pip"
     only_pip = deps.install_command(missing, use_apt=False, python="/usr/bin/python3")
     assert "apt-get" not in only_pip and " rasterio" in only_pip
     assert deps.install_command([]) == ""
