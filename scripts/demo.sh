@@ -1,10 +1,15 @@
 #!/usr/bin/env bash
 # Set up the core (no torch) in .venv and run the main job on the embedded default (model + sample scene).
+# On a fresh Debian/Ubuntu it first installs python3-venv with apt-get (as root, or says the one command to run).
 # Without an embedded default model (a checkout that dropped it) it generates the sample scene and shows it.
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/need_debs.sh
 PYTHON=${PYTHON:-python3}
-[ -x .venv/bin/python ] || "$PYTHON" -m venv .venv
+if [ ! -x .venv/bin/python ]; then
+  need_debs scripts/demo.sh python3-venv  # Debian's python3 makes no venv without it (a fresh Debian has no python3 either)
+  "$PYTHON" -m venv .venv
+fi
 .venv/bin/python -m pip install -q --upgrade pip
 .venv/bin/python -m pip install -q -e .
 out=${1:-out/demo}

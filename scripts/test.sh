@@ -3,8 +3,13 @@
 #   bash scripts/test.sh            # everything
 #   bash scripts/test.sh -k synth   # extra arguments go to pytest (core + training suites)
 # On a machine without QGIS the plugin tests are skipped with a reason; in CI (CI=true) QGIS is required.
+# What it needs from Debian/Ubuntu it installs with apt-get as root (or says the one command to run).
 set -euo pipefail
 cd "$(dirname "$0")/.."
+. scripts/need_debs.sh
+# python3-venv: Debian's python3 makes no venv without it (and pulls python3 into a fresh Debian);
+# gdal-bin: ogrinfo, which the GeoPackage tests open the outputs with. QGIS: scripts/test_qgis.sh.
+need_debs scripts/test.sh python3-venv gdal-bin
 
 PYTHON=${PYTHON:-python3}
 if [ ! -x .venv/bin/python ]; then
