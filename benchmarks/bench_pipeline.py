@@ -21,7 +21,7 @@ Scenes: a 2048^2 block rendered by the project's generator, repeated by windows 
 (deflate, tiled), with the generator's view tags. Expect about 5 us/px of model time for ``tiny`` on
 two CPU cores (16384^2 takes about half an hour there); ``--sizes`` chooses the sizes.
 
-    python benchmarks/bench_pipeline.py [--sizes 4096,16384] [--model tiny|fixture|M.onnx] [--checkpoint M.pt] [--threads N]
+    python benchmarks/bench_pipeline.py [--sizes 4096,16384] [--model tiny|fixture|M.onnx] [--checkpoint M.pt] [--baseline OLD.onnx] [--threads N]
 """
 
 from __future__ import annotations
@@ -39,6 +39,7 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[1]
+GSD_M = 0.5  # of the benchmark scenes, m/px
 
 
 def _have_torch() -> bool:
@@ -87,7 +88,7 @@ def make_scene(size: int, work: Path) -> Path:
     if out.exists():
         return out
     block = 2048
-    scene = render_scene(SceneSpec(size=block, seed=1, style="midrise", gsd_m=0.5, off_nadir_deg=20.0))
+    scene = render_scene(SceneSpec(size=block, seed=1, style="midrise", gsd_m=GSD_M, off_nadir_deg=20.0))
     img = np.ascontiguousarray(np.transpose(scene.image, (2, 0, 1)))
     t = scene.transform
     prof = dict(
@@ -216,37 +217,8 @@ def ort_vs_torch(
     return out
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", default="4096,16384")
-    ap.add_argument(
-        "--model", default="auto", help="tiny | fixture | PATH.onnx | auto (tiny if torch imports)"
-    )
-    ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--overlap", type=int, default=None, help="tile overlap, model px (default: the model's)")
-    ap.add_argument(
-        "--work", default=None, help="folder for scenes, models, outputs (default: a temp folder)"
-    )
-    ap.add_argument(
-        "--compare-tiles", type=int, default=8, help="tiles for the onnxruntime / torch comparison"
-    )
-    ap.add_argument(
-        "--checkpoint", default=None, help="training checkpoint (.pt) of --model PATH.onnx, for eager torch"
-    )
-    ap.add_argument("--score-threshold", type=float, default=None, help="default: the model's")
-    ap.add_argument("--json", default=None, help="also write the results to this JSON file")
-    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
-    ap.add_argument("--image", help=argparse.SUPPRESS)
-    ap.add_argument("--model-path", help=argparse.SUPPRESS)
-    args = ap.parse_args(argv)
-    if args.child:
-        child(args)
-        return 0
-    work = Path(args.work or tempfile.mkdtemp(prefix="mlsbrn-bench-"))
-    work.mkdir(parents=True, exist_ok=True)
-    kind = args.model if args.model != "auto" else ("tiny" if _have_torch() else "fixture")
-    model_path = make_model(kind, work)
-    print(f"model: {kind} ({model_path})" + (" - untrained network, real compute" if kind == "tiny" else ""))
+def run_sizes(model_path: Path, work: Path, args: argparse.Namespace) -> list:
+    """Reconstruct + write each ``--sizes`` scene with ``model_path``, each in a fresh process."""
     results = []
     for size in [int(s) for s in args.sizes.split(",")]:
         t = time.perf_counter()
@@ -273,18 +245,70 @@ def main(argv=None) -> int:
         line = [ln for ln in proc.stdout.splitlines() if ln.startswith("RESULT ")]
         if proc.returncode != 0 or not line:
             print(proc.stderr[-2000:], file=sys.stderr)
-            return 1
+            raise SystemExit(1)
         rec = json.loads(line[0][7:])
+        rec["km2_per_min"] = rec["mpx"] * GSD_M**2 / (rec["total_s"] / 60.0)
         results.append(rec)
         s = rec["split_s"]
         print(
-            f"{size:>6}^2 {rec['mpx']:7.1f} Mpx {rec['tiles']:6d} tiles {rec['buildings']:7d} buildings "
-            f"({rec['detections_kept_per_tile']:.0f} detections/tile) | "
-            f"{rec['total_s']:8.1f} s {rec['mpx_per_s']:6.2f} Mpx/s | read {s['read']:.1f} model {s['model']:.1f} "
+            f"{rec['model']}: {size:>6}^2 {rec['mpx']:7.1f} Mpx {rec['tiles']:6d} tiles {rec['buildings']:7d} "
+            f"buildings ({rec['detections_kept_per_tile']:.0f} detections/tile) | "
+            f"{rec['total_s']:8.1f} s {rec['mpx_per_s']:6.2f} Mpx/s {rec['km2_per_min']:6.2f} km^2/min | "
+            f"read {s['read']:.1f} model {s['model']:.1f} "
             f"post {s['post']:.1f} write {s['write']:.1f} s | non-model {100 * rec['non_model_share']:.1f} % | "
             f"peak RSS {rec['peak_rss_mb']:.0f} MB"
         )
+    return results
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--sizes", default="4096,16384")
+    ap.add_argument(
+        "--model", default="auto", help="tiny | fixture | PATH.onnx | auto (tiny if torch imports)"
+    )
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--overlap", type=int, default=None, help="tile overlap, model px (default: the model's)")
+    ap.add_argument(
+        "--work", default=None, help="folder for scenes, models, outputs (default: a temp folder)"
+    )
+    ap.add_argument(
+        "--compare-tiles", type=int, default=8, help="tiles for the onnxruntime / torch comparison"
+    )
+    ap.add_argument(
+        "--checkpoint", default=None, help="training checkpoint (.pt) of --model PATH.onnx, for eager torch"
+    )
+    ap.add_argument("--score-threshold", type=float, default=None, help="default: the model's")
+    ap.add_argument(
+        "--baseline",
+        default=None,
+        help="another .onnx run on the same scenes in the same run, each at its own default settings; "
+        "prints the area-rate ratio",
+    )
+    ap.add_argument("--json", default=None, help="also write the results to this JSON file")
+    ap.add_argument("--child", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--image", help=argparse.SUPPRESS)
+    ap.add_argument("--model-path", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args.child:
+        child(args)
+        return 0
+    work = Path(args.work or tempfile.mkdtemp(prefix="mlsbrn-bench-"))
+    work.mkdir(parents=True, exist_ok=True)
+    kind = args.model if args.model != "auto" else ("tiny" if _have_torch() else "fixture")
+    model_path = make_model(kind, work)
+    print(f"model: {kind} ({model_path})" + (" - untrained network, real compute" if kind == "tiny" else ""))
+    results = run_sizes(model_path, work, args)
     summary = {"model_kind": kind, "model": str(model_path), "cpu_count": os.cpu_count(), "results": results}
+    if args.baseline:
+        base = run_sizes(Path(args.baseline), work, args)
+        summary["baseline"] = {"model": args.baseline, "results": base}
+        for new, old in zip(results, base):
+            ratio = new["km2_per_min"] / old["km2_per_min"]
+            print(
+                f"{new['size']}^2 at {GSD_M} m: {new['model']} {new['km2_per_min']:.2f} km^2/min vs "
+                f"{old['model']} {old['km2_per_min']:.2f} km^2/min: x{ratio:.2f}"
+            )
     if len(results) >= 2:
         summary["rss_ratio_largest_vs_smallest"] = results[-1]["peak_rss_mb"] / results[0]["peak_rss_mb"]
         print(
