@@ -287,10 +287,12 @@ def fixture_onnx(
     k: int = 1,
     drop_output: Optional[str] = None,
     props: Optional[dict] = None,
+    outputs: Optional[dict] = None,
 ) -> Path:
     """A tiny ONNX graph obeying the contract: one fixed building in the middle of every tile.
 
-    Outputs depend on the input only through a zero-weighted mean (so the input is used).
+    Outputs depend on the input only through a zero-weighted mean (so the input is used). ``outputs``
+    replaces some outputs' constant arrays (name -> array), e.g. to build a model that breaks the contract.
     """
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -313,6 +315,8 @@ def fixture_onnx(
         "off_nadir_tan_c": np.array([0.3], np.float32),
         "offset_angle_sincos_c": np.array([-0.83, 0.55], np.float32),
     }
+    for name, arr in (outputs or {}).items():
+        consts[f"{name}_c"] = np.asarray(arr, np.float32)
     nodes = [
         helper.make_node("ReduceMean", ["image"], ["mean_all"], keepdims=0),
         helper.make_node("Mul", ["mean_all", "zero"], ["z"]),
