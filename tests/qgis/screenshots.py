@@ -2,9 +2,11 @@
 
     QT_QPA_PLATFORM=offscreen .venv-qgis/bin/python tests/qgis/screenshots.py [--model M.onnx]
 
-Renders the plugin's dialog (``QWidget.grab``) and a map of a reconstruction result styled by the
-plugin (QgsMapRendererParallelJob) over the image. Without ``--model`` (and without an embedded default
-model) it runs the oracle model of the tests on a generated scene, and says so in the picture's title.
+Renders the plugin's dialog (``QWidget.grab``) and the map of a reconstruction result as the plugin
+styles it (buildings by height, roofs as outlines) over the image (QgsMapRendererParallelJob). No 3D
+view: QGIS 3.22's Python has no offscreen 3D scene, and a print layout's 3D map item never finished
+rendering headless (Xvfb, Mesa) here. Without ``--model`` (and without an embedded default model) it
+runs the oracle model of the tests on a generated scene, and says so in the picture's title.
 """
 
 from __future__ import annotations
@@ -72,20 +74,20 @@ def main() -> int:
 
     plugin.show_dialog()
     dialog = plugin.dialog
-    dialog.model_widget.setFilePath(model)
+    dialog.option_widgets["MODEL"].setFilePath(model)
     dialog.output_widget.setFilePath(str(work / "buildings.gpkg"))
     dialog.cityjson_check.setChecked(True)
     dialog.cityjson_widget.setFilePath(str(work / "buildings.city.json"))
-    dialog.resize(640, dialog.sizeHint().height())
+    dialog.resize(680, dialog.sizeHint().height())
     dialog.grab().save(str(out / "qgis-dialog.png"))
     dialog.accept()
-    if not wait_for(lambda: plugin.added_layers, timeout_s=300):
+    if not wait_for(lambda: len(plugin.added_layers) == 2, timeout_s=600):
         print("reconstruction failed:", iface.bar.messages, file=sys.stderr)
         return 1
-    (buildings,) = plugin.added_layers
+    buildings, roofs = sorted(plugin.added_layers, key=lambda lyr: "roofs" in lyr.source())
 
     settings = QgsMapSettings()
-    settings.setLayers([buildings, image])
+    settings.setLayers([roofs, buildings, image])
     settings.setDestinationCrs(image.crs())
     settings.setExtent(image.extent())
     settings.setOutputSize(QSize(800, 800))
@@ -94,9 +96,11 @@ def main() -> int:
     job.start()
     job.waitForFinished()
     picture = job.renderedImage()
-    _legend(picture, buildings, f"{buildings.featureCount()} buildings, {label}")
+    _legend(picture, buildings, f"{buildings.featureCount()} buildings (roofs: white outlines), {label}")
     picture.save(str(out / "qgis-result.png"))
-    print(out / "qgis-dialog.png", out / "qgis-result.png")
+    written = [out / "qgis-dialog.png", out / "qgis-result.png"]
+    print(*written)
+    sys.stdout.flush()
     os._exit(0)
 
 
