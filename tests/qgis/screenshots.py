@@ -78,7 +78,7 @@ def main() -> int:
     dialog.output_widget.setFilePath(str(work / "buildings.gpkg"))
     dialog.cityjson_check.setChecked(True)
     dialog.cityjson_widget.setFilePath(str(work / "buildings.city.json"))
-    dialog.resize(680, dialog.sizeHint().height())
+    dialog.resize(max(760, dialog.sizeHint().width()), dialog.sizeHint().height())
     dialog.grab().save(str(out / "qgis-dialog.png"))
     dialog.accept()
     if not wait_for(lambda: len(plugin.added_layers) == 2, timeout_s=600):
