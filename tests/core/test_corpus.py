@@ -271,6 +271,13 @@ def _setup(step: str, out: Path, res: Dict[str, Path]) -> None:
         (out / "link.gpkg").symlink_to(out / "scene.tif")
     elif step == "hardlink_to_scene":
         os.link(out / "scene.tif", out / "hard.gpkg")
+    elif step == "char_device":
+        import stat
+
+        try:
+            os.mknod(out / "null.gpkg", stat.S_IFCHR | 0o666, os.makedev(1, 3))
+        except (PermissionError, AttributeError):
+            pytest.skip("creating a character device needs root")
     elif step == "fifo":
         os.mkfifo(out / "pipe.gpkg")
     elif step == "fifo_tif":
@@ -499,8 +506,6 @@ def _extra(name: str, out: Path, res: Dict[str, Path], stdout: str) -> None:
 
 @pytest.mark.parametrize("c", CASES, ids=[f"g{c['group']}-{c['id']}" for c in CASES])
 def test_case(c, resources, tmp_path, monkeypatch, capsys):
-    if c["id"] == "output_is_dev_null" and not Path("/dev/null").exists():
-        pytest.skip("no /dev/null here")
     out = tmp_path / "case"
     out.mkdir()
     flags = tmp_path / "flags"

@@ -164,3 +164,73 @@ def test_unsupported_bands(tmp_path):
     two = _tif(tmp_path / "two.tif", np.zeros((2, 16, 16), np.uint8))
     with pytest.raises(InputError, match="bands"):
         RasterSource(two)
+
+
+def test_palette_raster_is_expanded_through_its_colour_table(tmp_path):
+    p = tmp_path / "pal.tif"
+    idx = (np.arange(32 * 32).reshape(32, 32) % 3).astype(np.uint8)
+    colours = {0: (20, 30, 40, 255), 1: (200, 190, 180, 255), 2: (90, 160, 60, 255)}
+    with rasterio.open(
+        p,
+        "w",
+        driver="GTiff",
+        width=32,
+        height=32,
+        count=1,
+        dtype="uint8",
+        crs="EPSG:32650",
+        transform=Affine(0.5, 0, 500000, 0, -0.5, 2500000),
+        photometric="palette",
+    ) as ds:
+        ds.write(idx[None])
+        ds.write_colormap(1, colours)
+    with RasterSource(p) as src:
+        assert src.palette is not None and src.stretch is None
+        rgb, valid = src.read(Window(0, 0, 32, 32))
+        want = np.array([colours[int(i)][:3] for i in idx.ravel()], np.float32).reshape(32, 32, 3)
+        assert np.array_equal(rgb.transpose(1, 2, 0), want) and valid.all()
+        # resampled by nearest neighbour: only colours of the table, never blends of indices
+        small, _ = src.read(Window(0, 0, 32, 32), out_shape=(16, 16))
+        table = {tuple(c[:3]) for c in colours.values()}
+        assert {tuple(v) for v in small.reshape(3, -1).T.astype(int).tolist()} <= table
+
+
+@pytest.mark.parametrize(
+    "transform, problem",
+    [
+        (Affine(0.0, 0, 500000, 0, -0.5, 2500000), "zero pixel size"),
+        (Affine(0.5, 0, float("nan"), 0, -0.5, 2500000), "non-finite"),
+    ],
+)
+def test_bad_geotransform_refused_or_pixel_coords(tmp_path, transform, problem):
+    vrt = tmp_path / "bad.vrt"
+    src_tif = _tif(tmp_path / "a.tif", np.zeros((3, 16, 16), np.uint8))
+    gt = ", ".join(
+        repr(v) for v in (transform.c, transform.a, transform.b, transform.f, transform.d, transform.e)
+    )
+    vrt.write_text(
+        f'<VRTDataset rasterXSize="16" rasterYSize="16"><SRS>EPSG:32650</SRS><GeoTransform>{gt}</GeoTransform>'
+        + "".join(
+            f'<VRTRasterBand dataType="Byte" band="{b}"><SimpleSource><SourceFilename relativeToVRT="0">'
+            f"{src_tif}</SourceFilename><SourceBand>{b}</SourceBand></SimpleSource></VRTRasterBand>"
+            for b in (1, 2, 3)
+        )
+        + "</VRTDataset>"
+    )
+    with pytest.raises(InputError, match=problem):
+        RasterSource(vrt)
+    with RasterSource(vrt, pixel_coords=True) as src:
+        assert src.crs is None and src.gsd_m is None
+
+
+def test_vsi_paths_go_to_gdal(tmp_path):
+    import zipfile
+
+    p = _tif(tmp_path / "a.tif", np.zeros((3, 16, 16), np.uint8))
+    z = tmp_path / "a.zip"
+    with zipfile.ZipFile(z, "w") as zf:
+        zf.write(p, "a.tif")
+    with RasterSource(f"/vsizip/{z}/a.tif") as src:
+        assert src.width == 16 and src.name == f"/vsizip/{z}/a.tif"
+    with pytest.raises(InputError, match="GDAL cannot open this path"):
+        RasterSource(f"/vsizip/{z}/missing.tif")

@@ -289,7 +289,12 @@ def group2() -> List[Dict[str, Any]]:
             setup=["dem"],
         ),
         case(
-            "output_is_dev_null", 2, rec("{scene}", "-o", "/dev/null", "--overwrite"), 2, "not a regular file"
+            "output_is_char_device",
+            2,
+            rec("{scene}", "-o", "{out}/null.gpkg", "--overwrite"),
+            2,
+            "not a regular file",
+            setup=["char_device"],  # a copy of /dev/null in the case's folder: the real one stays safe
         ),
         case(
             "output_is_fifo",
