@@ -172,7 +172,7 @@ def load_model(
 DEFAULT_MAX_TILES = 5000
 
 
-def _number(
+def check_number(
     name: str, value: Any, lo: float = -math.inf, hi: float = math.inf, hi_open: bool = False
 ) -> None:
     """``value`` a finite number in ``[lo, hi]`` (``[lo, hi)`` with ``hi_open``), else :class:`InputError`."""
@@ -212,14 +212,14 @@ def check_parameters(
         raise InputError(
             f"footprint_source={footprint_source!r}: choose one of {', '.join(FOOTPRINT_SOURCES)}"
         )
-    _number("tolerance_m (CLI: --tolerance)", tolerance_m, 0.0, 1000.0)
-    _number("min_area_m2 (CLI: --min-area)", min_area_m2, 0.0)
+    check_number("tolerance_m (CLI: --tolerance)", tolerance_m, 0.0, 1000.0)
+    check_number("min_area_m2 (CLI: --min-area)", min_area_m2, 0.0)
     if score_threshold is not None:
-        _number("score_threshold (CLI: --score-threshold)", score_threshold, 0.0, 1.0)
+        check_number("score_threshold (CLI: --score-threshold)", score_threshold, 0.0, 1.0)
     if tta is not None and tta not in TTA_CHOICES:
         raise InputError(f"tta={tta!r}: choose one of {', '.join(map(str, TTA_CHOICES))} (1 = off)")
     if off_nadir_deg is not None:
-        _number(
+        check_number(
             "off_nadir_deg (CLI: --off-nadir), the angle at the ground in degrees",
             off_nadir_deg,
             0.0,
@@ -227,18 +227,18 @@ def check_parameters(
             True,
         )
     if sensor_azimuth_deg is not None:
-        _number(
+        check_number(
             "sensor_azimuth_deg (CLI: --azimuth), degrees clockwise from north",
             sensor_azimuth_deg,
             -360.0,
             360.0,
         )
     if threads is not None:
-        _number("threads (CLI: --threads)", threads, 1, 1024)
+        check_number("threads (CLI: --threads)", threads, 1, 1024)
     if tile_overlap_px is not None:
-        _number("tile_overlap_px (CLI: --overlap)", tile_overlap_px, 0, 1_000_000)
+        check_number("tile_overlap_px (CLI: --overlap)", tile_overlap_px, 0, 1_000_000)
     if max_tiles is not None:
-        _number("max_tiles (CLI: --max-tiles)", max_tiles, 1)
+        check_number("max_tiles (CLI: --max-tiles)", max_tiles, 1)
 
 
 def parse_crs(value: Any, name: str = "crs") -> Any:
@@ -255,6 +255,17 @@ def parse_crs(value: Any, name: str = "crs") -> Any:
             f"{name} {str(value)[:60]!r} is not a CRS ({str(exc).splitlines()[0][:80]}); give e.g. EPSG:4326"
         ) from None
     return crs
+
+
+def out_crs_pyproj(crs: Any) -> Any:
+    """The pyproj CRS of a rasterio CRS (``None`` when pyproj cannot read it)."""
+    from pyproj import CRS
+
+    try:
+        epsg = crs.to_epsg()
+        return CRS.from_epsg(epsg) if epsg else CRS.from_wkt(crs.to_wkt())
+    except Exception:  # pyproj's CRSError and friends
+        return None
 
 
 def _check_out_crs(source: RasterSource, out_crs: Any) -> None:
@@ -275,6 +286,14 @@ def _check_out_crs(source: RasterSource, out_crs: Any) -> None:
         ok = bool(np.all(np.isfinite(ox)) and np.all(np.isfinite(oy)))
     except Exception:  # pyproj raises ProjError and friends
         ok = False
+    area = getattr(out_crs_pyproj(out_crs), "area_of_use", None)
+    if ok and area is not None and source.work_crs is not None:
+        lon, lat = Transformer.from_crs(source.crs.to_wkt(), "EPSG:4326", always_xy=True).transform(
+            float(np.mean(xs)), float(np.mean(ys))
+        )
+        west, east = area.west - 1.0, area.east + 1.0
+        in_lon = west <= lon <= east if west <= east else (lon >= west or lon <= east)
+        ok = in_lon and area.south - 1.0 <= lat <= area.north + 1.0
     if not ok:
         raise InputError(
             f"the image cannot be expressed in the output CRS {out_crs.to_string()[:60]} (outside its area "

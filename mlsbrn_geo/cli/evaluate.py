@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 
 
 def add_parser(subparsers) -> None:
@@ -28,13 +29,13 @@ def _fmt(v) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
-    from ..api import _number
+    from ..api import check_number
+    from ..errors import InputError
     from ..evaluate import evaluate_files
 
-    _number("--iou", args.iou, 0.0, 1.0)
-    if args.iou == 0:
-        _number("--iou (above 0)", args.iou, 1e-9, 1.0)
-    _number("--min-area", args.min_area, 0.0)
+    if not (math.isfinite(args.iou) and 0.0 < args.iou <= 1.0):
+        raise InputError(f"--iou {args.iou}: give an IoU threshold in (0, 1], e.g. 0.5")
+    check_number("--min-area", args.min_area, 0.0)
     m = evaluate_files(args.pred, args.truth, iou_threshold=args.iou, min_area_m2=args.min_area)
     if args.json:
         print(json.dumps(m, indent=2))
