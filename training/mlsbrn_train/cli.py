@@ -1,4 +1,4 @@
-"""``mlsbrn-train``: train, evaluate, export, split.
+"""``mlsbrn-train``: train, evaluate, export, split, finetune.
 
 Expected problems raise :class:`mlsbrn_geo.errors.MlsbrnError` and print as one line with a non-zero exit.
 """
@@ -104,6 +104,31 @@ def _cmd_split(args) -> int:
         keep=args.keep,
     )
     print(json.dumps(counts))
+    return 0
+
+
+def _cmd_finetune(args) -> int:
+    from .finetune import finetune
+
+    _set_threads(args.threads)
+    res = finetune(
+        args.dataset,
+        args.out,
+        base=args.base,
+        steps=args.steps,
+        device=args.device,
+        lr=args.lr,
+        batch_size=args.batch_size,
+        seed=args.seed,
+        export_tile_size=args.export_tile_size,
+        evaluate=not args.no_eval,
+        overwrite=args.overwrite,
+        progress=not args.quiet,
+    )
+    print(res.table())
+    print(
+        f"wrote {res.model} (base {res.base['name']} step {res.base['step']}, {res.steps} steps) and {res.checkpoint}"
+    )
     return 0
 
 
@@ -221,6 +246,29 @@ def build_parser() -> argparse.ArgumentParser:
     )
     s.add_argument("--overwrite", action="store_true")
     s.set_defaults(func=_cmd_split)
+
+    f = sub.add_parser("finetune", help="fine-tune a model on a dataset made by `mlsbrn prepare`")
+    f.add_argument("dataset", metavar="DATASET", help="folder written by mlsbrn prepare")
+    f.add_argument(
+        "--from",
+        dest="base",
+        default="default",
+        metavar="default|CKPT|MODEL.onnx",
+        help="weights to start from: the default model's checkpoint, a checkpoint (.pt), or an exported "
+        "model whose checkpoint lies beside it (default: default)",
+    )
+    f.add_argument("--steps", type=int, default=200, help="optimiser steps (default 200)")
+    f.add_argument("--device", default="cpu", help="cpu or cuda")
+    f.add_argument("--out", required=True, metavar="RUN", help="output folder (model.onnx, last.pt, ...)")
+    f.add_argument("--lr", type=float, default=None, help="SGD learning rate (default 0.002)")
+    f.add_argument("--batch-size", type=int, default=None, help="tiles per step (default: the base's)")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--export-tile-size", type=int, default=None, help="input side of model.onnx, px")
+    f.add_argument("--no-eval", action="store_true", help="skip the validation metrics before and after")
+    f.add_argument("--overwrite", action="store_true", help="replace RUN/model.onnx")
+    f.add_argument("--quiet", action="store_true", help="no progress bar")
+    f.add_argument("--threads", type=int, default=None, help="torch CPU threads")
+    f.set_defaults(func=_cmd_finetune)
     return p
 
 

@@ -1,0 +1,133 @@
+"""``mlsbrn-train finetune``: a few steps on a tiny dataset made by ``mlsbrn prepare`` from a generated scene."""
+
+from __future__ import annotations
+
+import json
+
+import onnx
+import pytest
+import torch
+from mlsbrn_train.cli import main as train_main
+from mlsbrn_train.config import load_config, packaged_config
+from mlsbrn_train.finetune import DEFAULT_CHECKPOINT, finetune, resolve_base
+from mlsbrn_train.train import train
+
+from mlsbrn_geo.api import DEFAULT_MODEL
+from mlsbrn_geo.cli import main as core_main
+from mlsbrn_geo.contract import METADATA_KEY
+from mlsbrn_geo.errors import InputError
+from mlsbrn_geo.prepare import prepare_dataset
+
+
+@pytest.fixture(scope="module")
+def prepared(tmp_path_factory):
+    d = tmp_path_factory.mktemp("ft")
+    assert (
+        core_main(
+            [
+                "synth",
+                str(d / "scene"),
+                "--size",
+                "256",
+                "--seed",
+                "4",
+                "--style",
+                "suburb",
+                "--gsd",
+                "0.5",
+                "--off-nadir",
+                "20",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
+    rep = prepare_dataset(
+        d / "scene" / "image.tif",
+        d / "scene" / "truth.gpkg",
+        d / "ds",
+        height_field="height_m",
+        val_fraction=0.3,
+        tile_size=128,
+        gsd_m=0.5,
+        overlap_px=32,
+    )
+    assert rep.train_tiles and rep.val_tiles
+    cfg = load_config(packaged_config("tiny"))
+    cfg.schedule.steps = 2
+    cfg.log_every = 1
+    train(cfg, d / "base", progress=False, tensorboard=False)
+    return d, rep
+
+
+def test_finetune_writes_model_with_base_and_dataset(prepared, capsys):
+    d, rep = prepared
+    run = d / "run"
+    code = train_main(
+        [
+            "finetune",
+            str(d / "ds"),
+            "--from",
+            str(d / "base" / "last.pt"),
+            "--steps",
+            "3",
+            "--out",
+            str(run),
+            "--quiet",
+            "--batch-size",
+            "1",
+        ]
+    )
+    out = capsys.readouterr().out
+    assert code == 0
+    assert "strict F1" in out and "before" in out and "after" in out and "wrote" in out
+    proto = onnx.load(str(run / "model.onnx"))
+    meta = json.loads({p.key: p.value for p in proto.metadata_props}[METADATA_KEY])
+    tr = meta["training"]
+    assert tr["kind"] == "finetune" and tr["checkpoint"] == "last.pt"
+    assert tr["base_model"]["checkpoint"] == str(d / "base" / "last.pt") and tr["base_model"]["step"] == 2
+    assert tr["dataset"]["path"] == str(d / "ds") and tr["dataset"]["train_tiles"] == rep.train_tiles
+    assert tr["data"] == "coco" and tr["steps"] == 3 and meta["gsd_m"] == 0.5
+    res = json.loads((run / "finetune.json").read_text())
+    for when in ("before", "after"):
+        assert 0.0 <= res[when]["strict"]["f1"] <= 1.0
+    # the weights moved from the base's
+    a = torch.load(d / "base" / "last.pt", weights_only=False)["model"]
+    b = torch.load(run / "last.pt", weights_only=False)["model"]
+    assert any(not torch.equal(a[k], b[k]) for k in a if a[k].dtype.is_floating_point)
+    # the core runs the result; the exported model leads back to its checkpoint
+    from mlsbrn_geo.api import reconstruct
+
+    r = reconstruct(d / "scene" / "image.tif", run / "model.onnx", tta=1)
+    assert r.run["tiles"] > 0
+    assert resolve_base(run / "model.onnx") == run / "last.pt"
+    # a second run into the same folder needs --overwrite
+    code = train_main(
+        [
+            "finetune",
+            str(d / "ds"),
+            "--from",
+            str(run / "model.onnx"),
+            "--steps",
+            "1",
+            "--out",
+            str(run),
+            "--quiet",
+            "--no-eval",
+        ]
+    )
+    assert code == 2 and "--overwrite" in capsys.readouterr().err
+
+
+def test_finetune_clear_errors(prepared, tmp_path, capsys):
+    d, _ = prepared
+    assert not DEFAULT_CHECKPOINT.exists()
+    code = train_main(["finetune", str(d / "ds"), "--out", str(tmp_path / "r"), "--quiet"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "--from RUN/last.pt" in err[0]
+    with pytest.raises(InputError, match="not a dataset made by `mlsbrn prepare`"):
+        finetune(d / "scene", tmp_path / "r", base=d / "base" / "last.pt", steps=1)
+    # an ONNX model without its checkpoint (the embedded default): says which checkpoint to pass
+    with pytest.raises(InputError, match="inference weights only"):
+        resolve_base(DEFAULT_MODEL)
+    assert not (tmp_path / "r").exists()

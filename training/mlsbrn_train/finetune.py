@@ -1,0 +1,329 @@
+"""Fine-tune a trained model on a dataset made by ``mlsbrn prepare`` (``mlsbrn-train finetune``).
+
+The base weights come from a training checkpoint (``last.pt``): ``default`` is the default model's
+checkpoint when one is shipped with this package (:data:`DEFAULT_CHECKPOINT`), a ``.pt`` path is used as
+is, and an exported ``MODEL.onnx`` is traced back to the checkpoint it was exported from (``MODEL.pt``
+beside it, or the checkpoint its metadata names). The network (the base's own config) trains with the
+dataset's mixed levels (X^OH / X^H / X^N per tile, :mod:`mlsbrn_train.levels`), every loss term on, from
+the base's weights (:func:`mlsbrn_train.train.init_from_checkpoint`), with a fresh short schedule.
+
+Outputs in ``out``: ``last.pt``, ``losses.csv``, ``config.json`` (as :func:`mlsbrn_train.train.train`),
+``model.onnx`` (the contract metadata's free-form ``training`` section records the base model and the
+dataset) and ``finetune.json`` (the base, the dataset, the options, and the validation metrics before and
+after, both measured with the torch model on the dataset's ``val.json``).
+"""
+
+from __future__ import annotations
+
+import copy
+import json
+import math
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Dict, Optional, Union
+
+from mlsbrn_geo.errors import InputError, OutputError
+from mlsbrn_geo.io_atomic import atomic_path
+
+PathLike = Union[str, Path]
+
+#: Where a checkpoint of the shipped default model would live in this package (none is shipped now).
+DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default.pt"
+#: The metrics printed before / after (keys of :meth:`FootprintEvaluator.summary`).
+SHOWN = (
+    ("strict", "f1", "strict F1"),
+    ("strict", "precision", "strict P"),
+    ("strict", "recall", "strict R"),
+    ("reference", "f1", "ref. F1"),
+    (None, "offset_epe_px", "offset EPE px"),
+    (None, "height_mae_m", "height MAE m"),
+)
+
+
+@dataclass
+class FinetuneResult:
+    """What :func:`finetune` did: paths, the base, the dataset, and the validation metrics."""
+
+    out: str
+    model: str
+    checkpoint: str
+    base: Dict[str, Any]
+    dataset: Dict[str, Any]
+    steps: int
+    options: Dict[str, Any] = field(default_factory=dict)
+    before: Optional[Dict[str, Any]] = None
+    after: Optional[Dict[str, Any]] = None
+
+    def table(self) -> str:
+        """The validation metrics before and after as a small text table."""
+        if self.before is None or self.after is None:
+            return "no validation tiles in the dataset (prepared with --val-fraction 0): no metrics"
+        lines = [
+            f"{'validation (' + str(self.dataset.get('val_tiles')) + ' tiles)':<28}{'before':>10}{'after':>10}"
+        ]
+        for sec, key, label in SHOWN:
+            b = _metric(self.before, sec, key)
+            a = _metric(self.after, sec, key)
+            lines.append(f"{label:<28}{_fmt(b):>10}{_fmt(a):>10}")
+        return "\n".join(lines)
+
+
+def _metric(summary: Dict[str, Any], section: Optional[str], key: str) -> Optional[float]:
+    d = summary.get(section, {}) if section else summary
+    v = d.get(key) if isinstance(d, dict) else None
+    return float(v) if isinstance(v, (int, float)) and math.isfinite(float(v)) else None
+
+
+def _fmt(v: Optional[float]) -> str:
+    return "-" if v is None else f"{v:.3f}"
+
+
+def resolve_base(spec: Union[str, PathLike]) -> Path:
+    """The checkpoint to start from: ``"default"``, a ``.pt`` checkpoint or an exported ``.onnx``."""
+    s = str(spec)
+    if s == "default":
+        if DEFAULT_CHECKPOINT.is_file():
+            return DEFAULT_CHECKPOINT
+        raise InputError(
+            "no checkpoint of the default model is shipped with mlsbrn_train (the ONNX default holds "
+            "inference weights only); pass --from RUN/last.pt, the checkpoint a model was exported from "
+            "(scripts/train_default.sh writes runs/default_lite0/last.pt)"
+        )
+    p = Path(s)
+    if not p.is_file():
+        raise InputError(
+            f"--from {s}: no such file; pass default, a checkpoint (.pt) or an exported model (.onnx)"
+        )
+    if p.suffix.lower() != ".onnx":
+        return p
+    meta = _onnx_training(p)
+    for cand in (p.with_suffix(".pt"), _named(meta.get("checkpoint"), p.parent)):
+        if cand is not None and cand.is_file():
+            return cand
+    raise InputError(
+        f"--from {p}: an ONNX model holds inference weights only, and the checkpoint it was exported from "
+        f"was not found ({p.with_suffix('.pt').name} beside it, or its metadata's training.checkpoint); "
+        "pass that checkpoint with --from RUN/last.pt"
+    )
+
+
+def _named(value: Any, folder: Path) -> Optional[Path]:
+    if not value:
+        return None
+    q = Path(str(value))
+    return q if q.is_absolute() else folder / q
+
+
+def _onnx_training(path: Path) -> Dict[str, Any]:
+    import onnx
+
+    from mlsbrn_geo.contract import METADATA_KEY
+
+    try:
+        proto = onnx.load(str(path), load_external_data=False)
+    except Exception as exc:  # onnx raises DecodeError and others
+        raise InputError(f"--from {path} is not a valid ONNX file ({str(exc)[:100]})") from None
+    props = {p.key: p.value for p in proto.metadata_props}
+    try:
+        return dict(json.loads(props.get(METADATA_KEY, "{}")).get("training") or {})
+    except (json.JSONDecodeError, AttributeError):
+        return {}
+
+
+def read_dataset(dataset: PathLike) -> Dict[str, Any]:
+    """``DATASET/dataset.json`` of ``mlsbrn prepare`` (with the paths of its split files)."""
+    d = Path(dataset)
+    meta_path = d / "dataset.json"
+    if not d.is_dir() or not meta_path.is_file() or not (d / "train.json").is_file():
+        raise InputError(
+            f"{d} is not a dataset made by `mlsbrn prepare` (needs dataset.json, train.json, images/); "
+            "make one with mlsbrn prepare IMAGE --footprints LAYER -o DATASET"
+        )
+    try:
+        meta = json.loads(meta_path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{meta_path} is not valid JSON ({exc})") from None
+    meta["path"] = str(d)
+    return meta
+
+
+def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, **opts: Any):
+    """The base's config turned into a fine-tuning config on ``dataset`` (every level, every loss term)."""
+    from .config import SensorConfig, validate
+
+    cfg = copy.deepcopy(base_cfg)
+    cfg.name = f"{base_cfg.name}-finetune"
+    cfg.data.kind = "coco"
+    cfg.data.annotations = str(dataset / "train.json")
+    cfg.data.images = str(dataset)
+    cfg.data.tile_size = int(meta["tile_size"])
+    cfg.data.default_gsd_m = float(meta["gsd_m"])
+    cfg.data.levels = ()
+    cfg.data.num_workers = 0
+    cfg.data.augment.sensor = SensorConfig()  # the user's own imagery: no domain randomisation toward it
+    cfg.train_only, cfg.loss_terms = (), ()  # a base's last stage may have trained one head only
+    s = cfg.schedule
+    s.steps = int(steps)
+    s.lr = float(opts.get("lr") or 0.002)
+    s.batch_size = int(opts.get("batch_size") or s.batch_size)
+    s.warmup_iters = max(1, min(50, s.steps // 10))
+    s.milestones = (0.8,)
+    cfg.seed = int(opts.get("seed", 0))
+    cfg.log_every = max(1, min(10, s.steps))
+    cfg.ckpt_every = s.steps
+    cfg.init_skip, cfg.init_alias = (), ()
+    validate(cfg)
+    return cfg
+
+
+def finetune(
+    dataset: PathLike,
+    out: PathLike,
+    base: Union[str, PathLike] = "default",
+    steps: int = 200,
+    device: str = "cpu",
+    lr: Optional[float] = None,
+    batch_size: Optional[int] = None,
+    seed: int = 0,
+    export_tile_size: Optional[int] = None,
+    evaluate: bool = True,
+    overwrite: bool = False,
+    progress: bool = True,
+) -> FinetuneResult:
+    """Fine-tune ``base`` on a ``mlsbrn prepare`` dataset into ``out`` and export ``out/model.onnx``.
+
+    Args:
+        dataset: the folder written by ``mlsbrn prepare`` (``train.json``, ``val.json``, ``images/``).
+        base: ``"default"``, a checkpoint ``.pt``, or an exported ``.onnx`` (see :func:`resolve_base`).
+        steps: optimiser steps (batches of ``batch_size`` tiles, default the base's).
+        lr: SGD learning rate (default 0.002, a tenth of a from-scratch run's).
+        export_tile_size: input side of the exported model, px (default: the dataset's tile).
+        evaluate: measure the base and the result on the dataset's ``val.json`` (torch, score >= 0.4).
+
+    Returns a :class:`FinetuneResult` (also written to ``out/finetune.json``).
+    """
+    from .config import config_from_dict
+    from .evaluate import evaluate_model
+    from .export import export_model
+    from .train import load_model, read_checkpoint, train
+
+    if int(steps) < 1:
+        raise InputError(f"--steps {steps}: give at least 1")
+    ds = Path(dataset)
+    meta = read_dataset(ds)
+    ckpt_in = resolve_base(base)
+    out_dir = Path(out)
+    target = out_dir / "model.onnx"
+    if target.exists() and not overwrite:
+        raise OutputError(f"{target} exists; pass --overwrite or another --out")
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"{out_dir} is a file; give a folder with --out")
+    st = read_checkpoint(ckpt_in, prefix="--from: ")
+    base_cfg = config_from_dict(st["config"], legacy=True)
+    base_info = {
+        "checkpoint": str(ckpt_in),
+        "name": base_cfg.name,
+        "step": int(st["step"]),
+        "spec": str(base),
+    }
+    cfg = finetune_config(base_cfg, ds, meta, steps, lr=lr, batch_size=batch_size, seed=seed)
+    cfg.init_from = str(ckpt_in)
+    val = ds / "val.json"
+    has_val = val.is_file() and bool(json.loads(val.read_text()).get("images"))
+    before = after = None
+    if evaluate and has_val:
+        before = evaluate_model(
+            ckpt_in,
+            data=str(val),
+            images=str(ds),
+            device=device,
+            tile_size=cfg.data.tile_size,
+            progress=False,
+        )
+    out_dir.mkdir(parents=True, exist_ok=True)
+    train(cfg, out_dir, device=device, progress=progress, tensorboard=False)
+    ckpt_out = out_dir / "last.pt"
+    if evaluate and has_val:
+        after = evaluate_model(
+            ckpt_out,
+            data=str(val),
+            images=str(ds),
+            device=device,
+            tile_size=cfg.data.tile_size,
+            progress=False,
+        )
+    model = load_model(ckpt_out, "cpu")
+    ds_info = {
+        "path": str(ds),
+        "image": meta.get("image"),
+        "footprints": meta.get("footprints"),
+        "tile_size": meta.get("tile_size"),
+        "gsd_m": meta.get("gsd_m"),
+        "train_tiles": meta.get("train_tiles"),
+        "val_tiles": meta.get("val_tiles"),
+        "building_levels": meta.get("building_levels"),
+        "tile_levels": meta.get("tile_levels"),
+    }
+    tmp = out_dir / ".model.finetune.part.onnx"
+    export_model(
+        model, model.cfg_full, tmp, overwrite=True, step=int(model.train_step), tile_size=export_tile_size
+    )
+    try:
+        _record_in_metadata(tmp, target, overwrite, base_info, ds_info)
+    finally:
+        tmp.unlink(missing_ok=True)
+    res = FinetuneResult(
+        out=str(out_dir),
+        model=str(target),
+        checkpoint=str(ckpt_out),
+        base=base_info,
+        dataset=ds_info,
+        steps=int(steps),
+        options={
+            "lr": cfg.schedule.lr,
+            "batch_size": cfg.schedule.batch_size,
+            "seed": seed,
+            "device": device,
+        },
+        before=before,
+        after=after,
+    )
+    with atomic_path(out_dir / "finetune.json", overwrite=True) as t:
+        t.write_text(json.dumps(asdict(res), indent=2, default=str))
+    return res
+
+
+def _record_in_metadata(
+    src: Path, dst: Path, overwrite: bool, base: Dict[str, Any], dataset: Dict[str, Any]
+) -> None:
+    """Copy ``src`` to ``dst`` with the base model and the dataset in the metadata's ``training`` section."""
+    import onnx
+
+    from mlsbrn_geo.contract import METADATA_KEY, ModelMetadata
+
+    proto = onnx.load(str(src))
+    for p in proto.metadata_props:
+        if p.key == METADATA_KEY:
+            d = json.loads(p.value)
+            tr = dict(d.get("training") or {})
+            tr.update(
+                kind="finetune",
+                base_model=base,
+                dataset=dataset,
+                checkpoint="last.pt",  # beside model.onnx: `--from RUN/model.onnx` finds it
+            )
+            d["training"] = tr
+            p.value = json.dumps(d, sort_keys=True)
+    ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props}, source=str(dst))
+    with atomic_path(dst, overwrite=overwrite) as tmp:
+        onnx.save(proto, str(tmp))
+
+
+__all__ = [
+    "DEFAULT_CHECKPOINT",
+    "FinetuneResult",
+    "finetune",
+    "finetune_config",
+    "read_dataset",
+    "resolve_base",
+]
