@@ -255,7 +255,7 @@ def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_p
     out = tmp_path / "m.onnx"
     args = ["export", str(tmp_path / "last.pt"), "-o", str(out), "--inference", "offset_project=true"]
     args += ["--inference", "offset_field_gain=1.25"]
-    assert main(args + ["--footprint-source", "roof_offset", "--tta", "4"]) == 0
+    assert main(args + ["--footprint-source", "roof_offset", "--tta", "4", "--score-threshold", "0.35"]) == 0
     import onnx
 
     meta = ModelMetadata.from_props({p.key: p.value for p in onnx.load(str(out)).metadata_props})
@@ -266,7 +266,7 @@ def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_p
         "offset_field_gain": 1.25,
     }
     assert meta.architecture["heads"]["offset_field"] is True
-    assert meta.footprint_source == "roof_offset" and meta.tta == 4
+    assert meta.footprint_source == "roof_offset" and meta.tta == 4 and meta.score_threshold == 0.35
     no_field = TrainConfig(model=ModelConfig(**TINY))
     with pytest.raises(InputError, match="needs a model with the offset field"):
         apply_inference_options(no_field.model, {"offset_field_rois": True})

@@ -85,6 +85,7 @@ def _cmd_export(args) -> int:
         footprint_source=args.footprint_source,
         int8_conv_weights=args.int8_conv_weights,
         tta=args.tta,
+        score_threshold=args.score_threshold,
     )
     print(
         f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
@@ -229,6 +230,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=1,
         help="test-time tile copies the core runs and fuses with this model when the user names none "
         "(1 = off; measure with benchmarks/accuracy.py --tta)",
+    )
+    x.add_argument(
+        "--score-threshold",
+        type=float,
+        default=0.5,
+        help="detection score threshold the core uses with this model when the user names none, 0..1 "
+        "(measure with benchmarks/accuracy.py --score-threshold on the validation split)",
     )
     x.set_defaults(func=_cmd_export)
 

@@ -52,11 +52,12 @@ def metadata_for(
     max_building_px: Optional[int] = None,
     footprint_source: str = "rofe",
     tta: int = 1,
+    score_threshold: float = 0.5,
 ) -> ModelMetadata:
     """The contract metadata of ``model``; ``tile_size`` (input side, px) defaults to the training tile,
     ``max_building_px`` (largest building box + offset the core must keep whole, px) to half of it;
-    ``footprint_source`` is the source and ``tta`` the number of test-time tile copies the core uses
-    when the user names none."""
+    ``footprint_source`` is the source, ``tta`` the number of test-time tile copies and
+    ``score_threshold`` the detection threshold the core uses when the user names none."""
     m = cfg.model
     d = cfg.data
     tile = int(tile_size or d.tile_size)
@@ -65,7 +66,7 @@ def metadata_for(
         model_version=model_version or f"{__version__}+step{step}",
         tile_size=tile,
         gsd_m=float(model.gsd_m),
-        score_threshold=0.5,
+        score_threshold=float(score_threshold),
         mask_threshold=0.5,
         mask_size=m.mask_size,
         max_building_px=int(max_building_px or tile // 2),
@@ -197,6 +198,7 @@ def export_model(
     footprint_source: str = "rofe",
     int8_conv_weights: bool = False,
     tta: int = 1,
+    score_threshold: float = 0.5,
 ):
     """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`.
 
@@ -207,7 +209,8 @@ def export_model(
     convolutional, so a larger inference tile than the training tile is fine and means fewer overlapping
     tiles per scene; ``max_building_px`` sets the tile overlap the core uses (default: half the tile);
     ``footprint_source`` (``rofe`` or ``roof_offset``) is the source the core uses when the user names none,
-    ``tta`` the number of test-time tile copies (:mod:`mlsbrn_geo.tta`; 1, 2, 4 or 8).
+    ``tta`` the number of test-time tile copies (:mod:`mlsbrn_geo.tta`; 1, 2, 4 or 8) and
+    ``score_threshold`` the default detection threshold (0..1, measure it on a validation split).
     """
     import onnx
 
@@ -237,7 +240,9 @@ def export_model(
                 dynamic_axes={n: {0: "K"} for n in OUTPUT_NAMES[:6]},
             )
     proto = onnx.load_from_string(buf.getvalue())
-    meta = metadata_for(model, cfg, model_version, step, tile, max_building_px, footprint_source, tta)
+    meta = metadata_for(
+        model, cfg, model_version, step, tile, max_building_px, footprint_source, tta, score_threshold
+    )
     if int8_conv_weights:
         store_conv_weights_int8(proto)
         store_weights_fp16(proto)
@@ -272,6 +277,7 @@ def export_onnx(
     footprint_source: str = "rofe",
     int8_conv_weights: bool = False,
     tta: int = 1,
+    score_threshold: float = 0.5,
 ) -> ModelMetadata:
     """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`;
     ``inference`` overrides inference-only model keys, see :data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
@@ -291,6 +297,7 @@ def export_onnx(
         footprint_source=footprint_source,
         int8_conv_weights=int8_conv_weights,
         tta=tta,
+        score_threshold=score_threshold,
     )
 
 
