@@ -40,6 +40,7 @@ from __future__ import annotations
 import json
 import math
 import os
+import re
 import shutil
 import socket
 import uuid
@@ -310,9 +311,52 @@ def check_dataset_folder(out_dir: PathLike, overwrite: bool) -> Path:
     return out
 
 
-def _temp_folder(out: Path) -> Path:
-    tag = f"{socket.gethostname()}{os.getpid()}-{uuid.uuid4().hex[:8]}"
-    return out.resolve().parent / f".{out.name}.mlsbrn-{tag}.part"
+_HOST = re.sub(r"[^A-Za-z0-9]", "", socket.gethostname())[:24] or "host"
+_TEMP_RE = re.compile(
+    r"^\.(?P<name>.+)\.mlsbrn-prepare-(?P<host>[A-Za-z0-9]+)-(?P<pid>\d+)-[0-9a-f]{8}\.(part|old)$"
+)
+
+
+def _temp_folder(out: Path, kind: str = "part") -> Path:
+    """``.NAME.mlsbrn-prepare-HOST-PID-TOKEN.KIND`` beside ``out``."""
+    tag = f"mlsbrn-prepare-{_HOST}-{os.getpid()}-{uuid.uuid4().hex[:8]}.{kind}"
+    return out.resolve().parent / f".{out.name}.{tag}"
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
+
+
+def clean_stale_folders(parent: Path) -> List[Path]:
+    """Remove the temporary dataset folders that killed runs of this host left in ``parent``.
+
+    Only names of the pattern of :func:`_temp_folder` whose process no longer runs are touched; an old
+    dataset moved aside by such a run is put back when its target is missing."""
+    gone: List[Path] = []
+    try:
+        names = os.listdir(parent)
+    except OSError:
+        return gone
+    for name in names:
+        m = _TEMP_RE.match(name)
+        if not m or m["host"] != _HOST or int(m["pid"]) == os.getpid() or _pid_alive(int(m["pid"])):
+            continue
+        p = parent / name
+        if not p.is_dir() or p.is_symlink():
+            continue
+        target = parent / m["name"]
+        if name.endswith(".old") and not target.exists():
+            os.rename(p, target)
+        else:
+            shutil.rmtree(p, ignore_errors=True)
+        gone.append(p)
+    return gone
 
 
 def _place_folder(tmp: Path, out: Path) -> None:
@@ -320,7 +364,7 @@ def _place_folder(tmp: Path, out: Path) -> None:
     target = out.resolve().parent / out.name
     old: Optional[Path] = None
     if target.exists():
-        old = target.parent / f".{target.name}.mlsbrn-old-{uuid.uuid4().hex[:8]}"
+        old = _temp_folder(out, "old")
         os.rename(target, old)
     try:
         os.rename(tmp, target)
@@ -592,8 +636,15 @@ def prepare_dataset(
         elif levels_field is not None:
             heights = numeric_field(gdf, levels_field, label, "levels field") * float(storey_m)
             height_source = f"field {levels_field} x {storey_m:g} m"
+        warnings: List[str] = []
         if heights is not None:
             heights = np.where(heights > 0, heights, np.nan)
+            missing = int(np.isnan(heights).sum())
+            if missing:
+                warnings.append(
+                    f"{missing} of {len(heights)} features have no usable {height_field or levels_field} "
+                    "(missing, not a number or not positive): no height"
+                )
         clean = clean_geometries(list(gdf.geometry))
         try:
             gdf_img = gdf.set_geometry(clean.geoms, crs=gdf.crs).to_crs(src.crs)
@@ -619,7 +670,6 @@ def prepare_dataset(
                 f"no footprint of {label} overlaps {image} (layer bounds in the image CRS "
                 f"{_fmt_bounds(b)}, image bounds {_fmt_bounds(bounds)}); check that both cover the same area"
             )
-        warnings: List[str] = []
         view = src.view_metadata()
         view_info: Optional[Dict[str, Any]] = None
         off_nadir = view.off_nadir_deg
@@ -658,6 +708,7 @@ def prepare_dataset(
                 f"the footprints cover {len(jobs)} tile(s) of {tile} px, too few for a validation strip and "
                 "training tiles beside it; pass --val-fraction 0, a smaller --tile-size, or a larger area"
             )
+        clean_stale_folders(out.resolve().parent)
         tmp = _temp_folder(out)
         tmp.mkdir()
         try:
@@ -888,4 +939,5 @@ __all__ = [
     "clean_geometries",
     "tile_transform",
     "check_dataset_folder",
+    "clean_stale_folders",
 ]

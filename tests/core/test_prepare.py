@@ -372,3 +372,36 @@ def test_prepare_runs_without_torch(inputs, tmp_path):
     # the default model's tiling: its training tile and GSD
     assert meta["tiling_from"].startswith("mlsbrn-default") and meta["gsd_m"] == 0.5
     assert math.isclose(meta["tile_size"], 256)
+
+
+def test_roofs_without_heights_take_the_view_height(inputs, tmp_path):
+    """A matched roof and the image's view angles give an offset and the height eq. (1) implies."""
+    img, _, _ = inputs
+    polys, _ = _footprints_utm()
+    feet = polys[1:4]
+    v = geometry.offset_from_view(9.0, OFF_NADIR, AZIMUTH, (1, 0, 0, 0, 1, 0))  # metres east / north
+    roofs = [shapely.affinity.translate(p, v[0], v[1]) for p in feet]
+    fp = _geojson(tmp_path / "f.geojson", feet, [None] * 3)
+    gpd.GeoDataFrame(geometry=roofs, crs=UTM).to_file(tmp_path / "r.geojson")
+    rep = prepare_dataset(img, fp, tmp_path / "ds", roofs=tmp_path / "r.geojson", val_fraction=0, **KW)
+    assert rep.roofs_matched == 3 and rep.building_levels == {"OH": 3, "H": 0, "N": 0}
+    anns = _read(tmp_path / "ds")["train"]["annotations"]
+    assert anns and all(a["building_height"] == pytest.approx(9.0, abs=1e-3) for a in anns)
+
+
+def test_warnings_and_stale_temporaries(inputs, tmp_path):
+    img, fp, _ = inputs
+    # a folder left by a killed run of this host (its process is gone) is removed by the next run
+    dead = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True, text=True
+    )
+    from mlsbrn_geo.prepare import _HOST
+
+    stale = tmp_path / f".ds.mlsbrn-prepare-{_HOST}-{int(dead.stdout)}-0123abcd.part"
+    (stale / "images").mkdir(parents=True)
+    other = tmp_path / ".ds.mlsbrn-prepare-elsewhere-1-0123abcd.part"  # another host's: kept
+    other.mkdir()
+    rep = prepare_dataset(img, fp, tmp_path / "ds", levels_field="levels", val_fraction=0, **KW)
+    assert not stale.exists() and other.exists()
+    # the features without a usable value are counted: 5 nulls, 1 text ("n/a")
+    assert any(w.startswith("6 of 30 features have no usable levels") for w in rep.warnings), rep.warnings
