@@ -10,9 +10,10 @@ any point before or during the commit leaves all old files; after it, all new on
 Without ``overwrite`` a target created by someone else while the run worked is not replaced: the rename
 is an atomic "create only" (a hard link), and the run that comes second fails with a clear message.
 
-Temporaries are named ``.NAME.mlsbrn-HOSTPID-TOKEN.part.EXT`` (kept short enough for any legal NAME);
-those left by a killed run of this host (its process is gone) are removed by the next run writing to
-the same folder. Nothing else is ever removed.
+Temporaries are named ``.NAME.mlsbrn-HOSTPID-TOKEN.part.EXT`` (NAME cut and ended by ``~`` where a
+long name needs it) and old files kept aside ``....old.EXT``; those left by a killed run of this host
+(its process is gone) are removed by the next run writing to the same folder, and an old file kept
+aside is put back if its target is missing. Nothing else is ever removed.
 """
 
 from __future__ import annotations
@@ -40,7 +41,11 @@ _SQLITE_EXTRAS = ("-journal", "-wal", "-shm")
 #: Room kept in a temporary name for the longest SQLite extra.
 _EXTRA_ROOM = max(len(s) for s in _SQLITE_EXTRAS)
 _HOST = format(zlib.crc32(socket.gethostname().encode()) & 0xFFFF, "04x")
-_TEMP_RE = re.compile(r"^\..*\.mlsbrn-(?P<host>[0-9a-f]{4})(?P<pid>\d+)-[0-9a-f]+\.(?:part|old)[^/]*$")
+_TEMP_RE = re.compile(
+    r"^\.(?P<stem>.*)\.mlsbrn-(?P<host>[0-9a-f]{4})(?P<pid>\d+)-[0-9a-f]+\.(?P<kind>part|old)[^/]*$"
+)
+#: Ends the NAME part of a temporary name that had to be cut short.
+_CUT = "~"
 
 
 def _name_max(folder: Path) -> int:
@@ -64,14 +69,18 @@ def check_writable(path: PathLike, overwrite: bool = False) -> Path:
         raise OutputError(f"output {str(path)!r} is not a file name; give a path like out.gpkg")
     if str(path).startswith("/vsi"):
         raise OutputError(f"{path}: outputs are written to local files only; give a local path")
-    p = raw.resolve()
-    parent = _folder(p)
-    limit = _name_max(parent) if parent.is_dir() else 255
-    if len(os.fsencode(p.name)) > limit:
+    folder = _folder(raw)
+    limit = _name_max(folder) if folder.is_dir() else 255
+    if len(os.fsencode(raw.name)) > limit:
         raise OutputError(
-            f"output name {p.name[:40]}... is {len(os.fsencode(p.name))} bytes long; this file system "
+            f"output name {raw.name[:40]}... is {len(os.fsencode(raw.name))} bytes long; this file system "
             f"allows at most {limit}: choose a shorter name"
         )
+    try:
+        p = raw.resolve()
+    except OSError as exc:
+        raise OutputError(f"output {raw}: {exc.strerror or exc}; choose another path") from None
+    parent = _folder(p)
     if p.exists() or p.is_symlink():
         if p.is_dir():
             raise OutputError(f"{raw} is a folder; give a file name")
@@ -99,6 +108,7 @@ def check_outputs(
     """
     resolved: List[Path] = []
     for o in outputs:
+        check_writable(o, overwrite=True)  # names, folders
         p = Path(o).resolve()
         for q, prev in zip(resolved, outputs):
             if p == q:
@@ -123,7 +133,10 @@ def _temp_name(target: Path, kind: str) -> Path:
     suffix = target.suffix if len(target.suffix) <= 16 else ""
     tag = f".mlsbrn-{_HOST}{os.getpid()}-{secrets.token_hex(3)}.{kind}{suffix}"
     room = _name_max(target.parent) - _EXTRA_ROOM - len(tag) - 1
-    stem = os.fsencode(target.name)[: max(room, 1)].decode("utf-8", "ignore")
+    name = os.fsencode(target.name)
+    stem = target.name
+    if len(name) > room or stem.endswith(_CUT):
+        stem = name[: max(room - len(_CUT), 1)].decode("utf-8", "ignore") + _CUT
     return target.with_name(f".{stem}{tag}")
 
 
@@ -140,7 +153,8 @@ def _alive(pid: int) -> bool:
 def clean_stale_temporaries(folder: PathLike) -> List[Path]:
     """Remove the temporaries that killed runs of this host left in ``folder``; returns what went.
 
-    Only names of this module's pattern whose process no longer runs are touched.
+    Only names of this module's pattern whose process no longer runs are touched. An old file that such
+    a run had moved aside is put back when its target is missing (else removed: the target is newer).
     """
     removed: List[Path] = []
     try:
@@ -153,9 +167,17 @@ def clean_stale_temporaries(folder: PathLike) -> List[Path]:
             continue
         p = Path(folder) / name
         with contextlib.suppress(OSError):
-            if p.is_file() and not p.is_symlink():
-                p.unlink()
-                removed.append(p)
+            if not p.is_file() or p.is_symlink():
+                continue
+            if m["kind"] == "old":  # an old file kept aside by a run killed while it committed
+                if m["stem"].endswith(_CUT):
+                    continue  # its target's name is unknown: keep it
+                target = Path(folder) / m["stem"]
+                if not target.exists():
+                    os.rename(p, target)  # the old file back where it was
+                    continue
+            p.unlink()
+            removed.append(p)
     return removed
 
 

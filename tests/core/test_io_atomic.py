@@ -120,3 +120,19 @@ def test_same_file_checks(tmp_path):
         with pytest.raises(OutputError, match="not a regular file"):
             check_outputs(["/dev/null"], overwrite=True)
     assert img.read_text() == "image"
+
+
+def test_old_file_moved_aside_by_a_killed_commit_is_put_back(tmp_path):
+    dead = subprocess.Popen([sys.executable, "-c", "pass"])
+    dead.wait()
+    tag = f"mlsbrn-{io_atomic._HOST}{dead.pid}-abc123"
+    aside = tmp_path / f".b.gpkg.{tag}.old.gpkg"  # b.gpkg itself is missing: the kill came between renames
+    aside.write_text("the user's old b.gpkg")
+    kept = tmp_path / f".c.gpkg.{tag}.old.gpkg"  # c.gpkg is in place: the old copy is not needed
+    kept.write_text("old c")
+    (tmp_path / "c.gpkg").write_text("new c")
+    cut = tmp_path / f".{'n' * 200}~.{tag}.old.gpkg"  # a cut name: its target is unknown
+    cut.write_text("old n")
+    assert clean_stale_temporaries(tmp_path) == [kept]
+    assert (tmp_path / "b.gpkg").read_text() == "the user's old b.gpkg" and not aside.exists()
+    assert (tmp_path / "c.gpkg").read_text() == "new c" and cut.exists()
