@@ -57,6 +57,8 @@ class FinetuneResult:
     def table(self) -> str:
         """The validation metrics before and after as a small text table."""
         if self.before is None or self.after is None:
+            if not self.options.get("evaluate", True):
+                return "validation metrics skipped (--no-eval)"
             return "no validation tiles in the dataset (prepared with --val-fraction 0): no metrics"
         lines = [
             f"{'validation (' + str(self.dataset.get('val_tiles')) + ' tiles)':<28}{'before':>10}{'after':>10}"
@@ -283,6 +285,7 @@ def finetune(
             "lr": cfg.schedule.lr,
             "batch_size": cfg.schedule.batch_size,
             "seed": seed,
+            "evaluate": bool(evaluate),
             "device": device,
         },
         before=before,
