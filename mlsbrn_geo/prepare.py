@@ -58,7 +58,7 @@ from shapely.geometry.base import BaseGeometry
 from . import __version__, geometry
 from .errors import InputError, OutputError
 from .progress import CancelToken, ProgressCallback, check, report
-from .raster import RasterSource
+from .raster import RasterSource, sidecar_path
 from .tiling import TileJob, plan_tiles, required_overlap
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -292,22 +292,37 @@ def _parts(g: BaseGeometry) -> List[Polygon]:
 # ----------------------------------------------------------------------------------------------------
 
 
-def check_dataset_folder(out_dir: PathLike, overwrite: bool) -> Path:
-    """The target folder of a dataset, checked before any work: parent writable, target absent
-    (or a folder and ``overwrite``)."""
+def check_dataset_folder(
+    out_dir: PathLike, overwrite: bool, inputs: Sequence[Optional[PathLike]] = ()
+) -> Path:
+    """The target folder of a dataset, checked before any work: parent writable; target absent, empty,
+    or (with ``overwrite``) a dataset an earlier ``prepare`` wrote; no input inside it."""
     out = Path(out_dir)
     if str(out_dir).startswith("/vsi"):
         raise OutputError(f"{out_dir}: datasets are written to local folders only; give a local path")
-    parent = out.resolve().parent
+    target = out.resolve()
+    parent = target.parent
     if not parent.is_dir():
         raise OutputError(f"output folder {out.parent} does not exist; create it first")
     if not os.access(parent, os.W_OK):
         raise OutputError(f"output folder {out.parent} is not writable; choose another -o")
+    for i in inputs:
+        if i is None or str(i).startswith("/vsi"):
+            continue
+        q = Path(i).resolve()
+        if q == target or target in q.parents:
+            raise OutputError(f"the input {i} lies in the output folder {out}; choose another -o")
     if out.exists() or out.is_symlink():
-        if not out.is_dir():
+        if not out.is_dir() or out.is_symlink():
             raise OutputError(f"{out} exists and is not a folder; give a new folder name with -o")
-        if not overwrite and any(out.iterdir()):
-            raise OutputError(f"{out} exists and is not empty; pass --overwrite to replace it")
+        if any(out.iterdir()):
+            if not overwrite:
+                raise OutputError(f"{out} exists and is not empty; pass --overwrite to replace it")
+            if not (out / "dataset.json").is_file():
+                raise OutputError(
+                    f"{out} is not a dataset written by mlsbrn prepare (no dataset.json): it is not replaced "
+                    "even with --overwrite; choose another -o"
+                )
     return out
 
 
@@ -611,7 +626,7 @@ def prepare_dataset(
         raise InputError(f"storey height {storey_m} m: give a number in (0, 20]")
     if not (math.isfinite(val_fraction) and 0 <= val_fraction <= 0.5):
         raise InputError(f"validation fraction {val_fraction}: give a number in [0, 0.5]")
-    out = check_dataset_folder(out_dir, overwrite)
+    out = check_dataset_folder(out_dir, overwrite, [image, sidecar_path(image), footprints, roofs, model])
     if tile_size is None or gsd_m is None or overlap_px is None:
         m_tile, m_gsd, m_max, model_label = _model_defaults(model)
     else:

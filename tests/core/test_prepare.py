@@ -323,31 +323,37 @@ def test_cancel_and_existing_output(inputs, tmp_path, capsys):
         prepare_dataset(img, fp, tmp_path / "ds", val_fraction=0, progress=progress, cancel=token, **KW)
     assert calls and calls[-1][1] > 2
     _nothing_written(tmp_path, tmp_path / "ds")
-    # an existing non-empty folder is refused without --overwrite, and replaced whole with it
+    # an existing non-empty folder is refused without --overwrite; with it, only an earlier dataset is replaced
     old = tmp_path / "old"
     old.mkdir()
     (old / "keep.txt").write_text("x")
-    code, err = _run(
-        ["prepare", str(img), "--footprints", str(fp), "-o", str(old), "--quiet"] + TILING, capsys
-    )
+    base = ["prepare", str(img), "--footprints", str(fp), "--quiet", "--val-fraction", "0"] + TILING
+    code, err = _run(base + ["-o", str(old)], capsys)
     assert code == 2 and "--overwrite" in err[0] and (old / "keep.txt").exists()
-    code, _ = _run(
+    code, err = _run(base + ["-o", str(old), "--overwrite"], capsys)
+    assert code == 2 and "not a dataset written by mlsbrn prepare" in err[0] and (old / "keep.txt").exists()
+    ds = tmp_path / "ds2"
+    assert _run(base + ["-o", str(ds)], capsys)[0] == 0
+    (ds / "images" / "stale.tif").write_text("x")
+    assert _run(base + ["-o", str(ds), "--overwrite"], capsys)[0] == 0
+    assert not (ds / "images" / "stale.tif").exists() and (ds / "train.json").is_file()
+    _nothing_written(tmp_path, tmp_path / "none")
+    # an input inside the output folder is refused (an --overwrite would remove it)
+    code, err = _run(
         [
             "prepare",
-            str(img),
+            str(ds / "images" / "000001.tif"),
             "--footprints",
             str(fp),
             "-o",
-            str(old),
-            "--quiet",
+            str(ds),
             "--overwrite",
-            "--val-fraction",
-            "0",
+            "--quiet",
         ]
         + TILING,
         capsys,
     )
-    assert code == 0 and not (old / "keep.txt").exists() and (old / "train.json").is_file()
+    assert code == 2 and "lies in the output folder" in err[0] and (ds / "images" / "000001.tif").is_file()
     with pytest.raises(InputError, match="not both"):
         prepare_dataset(img, fp, tmp_path / "z", height_field="a", levels_field="b", **KW)
 
