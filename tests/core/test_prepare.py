@@ -411,3 +411,28 @@ def test_warnings_and_stale_temporaries(inputs, tmp_path):
     assert not stale.exists() and other.exists()
     # the features without a usable value are counted: 5 nulls, 1 text ("n/a")
     assert any(w.startswith("6 of 30 features have no usable levels") for w in rep.warnings), rep.warnings
+
+
+def test_failure_mid_way_leaves_nothing(inputs, tmp_path, monkeypatch, capsys):
+    """A write that fails after some tiles (here: the disk fills up at the third) leaves no folder."""
+    import mlsbrn_geo.prepare as prep
+
+    img, fp, _ = inputs
+    real = prep._write_tile
+    calls = []
+
+    def failing(path, *a, **k):
+        calls.append(path)
+        if len(calls) == 3:
+            raise OSError(28, "No space left on device", str(path))
+        return real(path, *a, **k)
+
+    monkeypatch.setattr(prep, "_write_tile", failing)
+    out = tmp_path / "ds"
+    code, err = _run(
+        ["prepare", str(img), "--footprints", str(fp), "-o", str(out), "--quiet", "--val-fraction", "0"]
+        + TILING,
+        capsys,
+    )
+    assert len(calls) == 3 and code == 2 and len(err) == 1 and "No space left" in err[0]
+    _nothing_written(tmp_path, out)
