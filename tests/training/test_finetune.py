@@ -125,6 +125,9 @@ def test_finetune_clear_errors(prepared, tmp_path, capsys):
     code = train_main(["finetune", str(d / "ds"), "--out", str(tmp_path / "r"), "--quiet"])
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--from RUN/last.pt" in err[0]
+    if not torch.cuda.is_available():
+        with pytest.raises(InputError, match="CUDA is not available"):
+            finetune(d / "ds", tmp_path / "r", base=d / "base" / "last.pt", steps=1, device="cuda")
     with pytest.raises(InputError, match="not a dataset made by `mlsbrn prepare`"):
         finetune(d / "scene", tmp_path / "r", base=d / "base" / "last.pt", steps=1)
     # an ONNX model without its checkpoint (the embedded default): says which checkpoint to pass

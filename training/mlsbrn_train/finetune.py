@@ -204,6 +204,8 @@ def finetune(
 
     Returns a :class:`FinetuneResult` (also written to ``out/finetune.json``).
     """
+    import torch
+
     from .config import config_from_dict
     from .evaluate import evaluate_model
     from .export import export_model
@@ -211,6 +213,8 @@ def finetune(
 
     if int(steps) < 1:
         raise InputError(f"--steps {steps}: give at least 1")
+    if str(device).startswith("cuda") and not torch.cuda.is_available():
+        raise InputError("--device cuda requested but CUDA is not available; use --device cpu")
     ds = Path(dataset)
     meta = read_dataset(ds)
     ckpt_in = resolve_base(base)
