@@ -436,3 +436,45 @@ def test_failure_mid_way_leaves_nothing(inputs, tmp_path, monkeypatch, capsys):
     )
     assert len(calls) == 3 and code == 2 and len(err) == 1 and "No space left" in err[0]
     _nothing_written(tmp_path, out)
+
+
+def test_geographic_image_and_non_polygon_features(tmp_path):
+    """An image in EPSG:4326 (degrees) and footprints in UTM with a point and a line among them: the
+    annotations still map back to their polygons (IoU > 0.99); the point and the line are counted."""
+    from rasterio.warp import transform_bounds
+
+    left, bottom, right, top = transform_bounds(UTM, "EPSG:4326", X0, Y0 - H * GSD, X0 + W * GSD, Y0)
+    img = tmp_path / "geo.tif"
+    rng = np.random.default_rng(2)
+    with rasterio.open(
+        img,
+        "w",
+        driver="GTiff",
+        width=W,
+        height=H,
+        count=3,
+        dtype="uint8",
+        crs="EPSG:4326",
+        transform=rasterio.transform.from_bounds(left, bottom, right, top, W, H),
+    ) as dst:
+        dst.write(rng.integers(0, 255, (3, H, W), dtype=np.uint8))
+    polys, _ = _footprints_utm()
+    geoms = polys[:12] + [
+        shapely.Point(X0 + 50, Y0 - 50),
+        shapely.LineString([(X0 + 5, Y0 - 5), (X0 + 30, Y0 - 9)]),
+    ]
+    fp = tmp_path / "f.gpkg"
+    gpd.GeoDataFrame({"h": [6.0] * len(geoms)}, geometry=geoms, crs=UTM).to_file(fp)
+    rep = prepare_dataset(img, fp, tmp_path / "ds", height_field="h", val_fraction=0, **KW)
+    assert rep.skipped_not_polygon == 2 and rep.buildings == 12
+    src = gpd.read_file(fp).to_crs("EPSG:4326")
+    coco = _read(tmp_path / "ds")["train"]
+    by_img = {r["id"]: r for r in coco["images"]}
+    assert coco["annotations"]
+    for a in coco["annotations"]:
+        rec = by_img[a["image_id"]]
+        assert rec["crs"] == "EPSG:4326" and rec["gsd_m"] == pytest.approx(0.5, rel=0.02)
+        tile_map = _to_map(box(0, 0, rec["valid_shape"][1], rec["valid_shape"][0]), rec["transform"])
+        ref = max(_polys(src.geometry[a["source_fid"]].intersection(tile_map)), key=lambda p: p.area)
+        got = _to_map(_tile_polygon(a), rec["transform"])
+        assert got.intersection(ref).area / got.union(ref).area > 0.99
