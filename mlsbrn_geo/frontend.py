@@ -35,7 +35,7 @@ class Option:
     ``kind``: ``enum`` (``choices`` of (label, core value); the value is the choice's index), ``number``
     (``minimum``..``maximum``, ``unit``), ``file`` (``extension``) or ``raster`` (a raster layer / file).
     ``optional`` options may stay empty (``None``): the core then decides (e.g. the model's threshold);
-    ``empty_text`` says what empty means.
+    ``empty_text`` says what empty means; ``integer`` numbers are whole.
     """
 
     name: str
@@ -50,6 +50,7 @@ class Option:
     optional: bool = False
     extension: str = ""
     empty_text: str = ""
+    integer: bool = False
 
     def value(self, index_or_number: Any) -> Any:
         """The core's value for a front-end value (an enum index, a number, a path; None/"" = unset)."""
@@ -70,7 +71,7 @@ class Option:
                 self.maximum is not None and number > self.maximum
             ):
                 raise ValueError(f"{self.label}: {number:g} is outside {self.minimum:g}..{self.maximum:g}")
-            return number
+            return int(round(number)) if self.integer else number
         return str(index_or_number)
 
     def label_of(self, core_value: Any) -> Optional[str]:
@@ -119,6 +120,8 @@ RECONSTRUCT_OPTIONS: Tuple[Option, ...] = (
     Option("SENSOR_AZIMUTH", "sensor_azimuth_deg", "Sensor azimuth override (degrees clockwise from north)",
            "number", optional=True, minimum=0.0, maximum=360.0, unit="°", empty_text="from the image"),
     Option("DEM", "dem", "Terrain model (DEM)", "raster", optional=True, empty_text="none"),
+    Option("MAX_TILES", "max_tiles", "Most tiles a run may plan (a safety limit)", "number", default=5000,
+           minimum=1, maximum=10_000_000, integer=True),
 )  # fmt: skip
 
 OPTIONS_BY_NAME: Dict[str, Option] = {o.name: o for o in RECONSTRUCT_OPTIONS}
@@ -142,6 +145,8 @@ _HINT = re.compile(r"\s*\((?:CLI|API)[^()]*\)")
 _ASSIGN = re.compile(r"\b([a-z_]+)=(?:'([^']*)'|([\w.]+))")
 _PASS_BOTH = re.compile(r"\bpass ([a-z_]+) and ([a-z_]+)\b")
 _PASS_ONE = re.compile(r"\bpass ([a-z_]+)\b(?!=)")
+_PASS_FLAG = re.compile(r"\bpass --([a-z][a-z-]*) (\S+)")
+_IDENTIFIER = re.compile(r"(?<!['\w])([a-z]+(?:_[a-z0-9]+)+)\b(?!['\w])")
 #: phrases about options QGIS does not have, and what a QGIS user does instead
 _QGIS_INSTEAD = (
     (re.compile(r"(?:\s*\(e\.g\. gdal_translate[^)]*\))?\s*or pass pixel_coords=True[^;.]*"),
@@ -176,6 +181,14 @@ def for_gui(message: str) -> str:
         shown = option.label_of(raw) if option.choices else None
         return f"{_label(option.kwarg)} = '{shown if shown is not None else raw}'"
 
+    text = _PASS_FLAG.sub(
+        lambda m: (
+            f"set {_label(m.group(1).replace('-', '_'))} to {m.group(2)}"
+            if m.group(1).replace("-", "_") in OPTIONS_BY_KWARG
+            else m.group(0)
+        ),
+        text,
+    )
     text = _ASSIGN.sub(assign, text)
     text = _PASS_BOTH.sub(
         lambda m: (
@@ -188,7 +201,10 @@ def for_gui(message: str) -> str:
     text = _PASS_ONE.sub(
         lambda m: f"set {_label(m.group(1))}" if m.group(1) in OPTIONS_BY_KWARG else m.group(0), text
     )
-    return text
+    # what is left of keyword names (snake_case, never plain words such as "model"): their labels
+    return _IDENTIFIER.sub(
+        lambda m: _label(m.group(1)) if m.group(1) in OPTIONS_BY_KWARG else m.group(0), text
+    )
 
 
 def progress_text(done: int, total: int, message: str = "") -> str:

@@ -40,7 +40,7 @@ from qgis.core import (
 )
 
 from . import deps
-from .compat import NUMBER_DOUBLE, VECTOR_ANY, VECTOR_POLYGON, WRITER_NO_ERROR
+from .compat import NUMBER_DOUBLE, NUMBER_INTEGER, VECTOR_ANY, VECTOR_POLYGON, WRITER_NO_ERROR
 
 deps.use_bundled_core()
 try:  # standard library only: importable wherever the core is, even without its compiled dependencies
@@ -280,7 +280,8 @@ def _parameter(option: Any) -> Any:
             defaultValue=option.default,
         )  # fmt: skip
     if option.kind == "number":
-        kwargs: Dict[str, Any] = {"type": NUMBER_DOUBLE, "optional": option.optional}
+        kwargs: Dict[str, Any] = {"type": NUMBER_INTEGER if option.integer else NUMBER_DOUBLE}
+        kwargs["optional"] = option.optional
         if option.default is not None:
             kwargs["defaultValue"] = option.default
         if option.minimum is not None:

@@ -19,6 +19,7 @@ def _enum(new_path: str, old: Any, old_name: str) -> Any:
 
 
 NUMBER_DOUBLE = _enum("ProcessingNumberParameterType.Double", QgsProcessingParameterNumber, "Double")
+NUMBER_INTEGER = _enum("ProcessingNumberParameterType.Integer", QgsProcessingParameterNumber, "Integer")
 VECTOR_POLYGON = _enum("ProcessingSourceType.VectorPolygon", QgsProcessing, "TypeVectorPolygon")
 VECTOR_ANY = _enum("ProcessingSourceType.VectorAnyGeometry", QgsProcessing, "TypeVectorAnyGeometry")
 WRITER_NO_ERROR = getattr(QgsVectorFileWriter, "NoError", None)

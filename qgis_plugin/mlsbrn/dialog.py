@@ -127,7 +127,7 @@ class ReconstructDialog(QDialog):
             low = option.minimum if option.minimum is not None else -1e9
             high = option.maximum if option.maximum is not None else 1e9
             step = 0.05 if high <= 1.0 else 1.0
-            spin.setDecimals(2)
+            spin.setDecimals(0 if option.integer else 2)
             spin.setSingleStep(step)
             if option.optional:  # one step below the minimum means "empty"
                 spin.setRange(low - step, high)

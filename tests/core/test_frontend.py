@@ -44,6 +44,7 @@ def test_reconstruct_kwargs_maps_indices_numbers_and_empty_values():
     assert kwargs["regularise"] == "none" and kwargs["tta"] == 1 and kwargs["angle_mode"] == "metadata"
     assert kwargs["off_nadir_deg"] == 25.0 and kwargs["score_threshold"] is None and kwargs["dem"] == "d.tif"
     assert kwargs["tolerance_m"] == 1.0 and kwargs["min_area_m2"] == 10.0  # defaults
+    assert frontend.reconstruct_kwargs({"MAX_TILES": 12.0})["max_tiles"] == 12  # whole numbers
     with pytest.raises(ValueError, match="unknown reconstruction options: TYPO"):
         frontend.reconstruct_kwargs({"TYPO": 1})
     with pytest.raises(ValueError, match="choice 9"):
@@ -89,6 +90,22 @@ def test_for_gui_names_options_by_their_labels():
     assert "angle_mode" not in text and "off_nadir_deg" not in text and "--" not in text
     assert "(IMD, DIMAP, tags or IMAGE.view.json sidecar)" in text  # other parentheses stay
     assert frontend.for_gui("a plain message (with a note)") == "a plain message (with a note)"
+
+
+def test_for_gui_on_the_core_limits_and_checks():
+    from mlsbrn_geo.api import check_parameters
+
+    with pytest.raises(InputError) as raised:
+        check_parameters(max_tiles=0)
+    text = frontend.for_gui(str(raised.value))
+    assert text.startswith("'Most tiles a run may plan (a safety limit)' = 0") and "max_tiles" not in text
+    core = "this run plans 12 tiles, more than the limit of 5 tiles; pass --max-tiles 12 (API: max_tiles=12) to run it anyway"
+    text = frontend.for_gui(core)
+    assert text.endswith("set 'Most tiles a run may plan (a safety limit)' to 12 to run it anyway")
+    assert "--" not in text and "API" not in text
+    assert (
+        frontend.for_gui("model m.onnx is not a valid ONNX file") == "model m.onnx is not a valid ONNX file"
+    )
 
 
 def test_progress_text_is_readable():
