@@ -3,7 +3,7 @@
 A square tile has eight symmetries (the dihedral group: quarter turns, each with or without a mirror).
 The network is not exactly equivariant to them, so running it on several copies of the same tile and
 averaging what each copy saw, mapped back to the tile's own axes, gives steadier scores, boxes, masks,
-offsets, heights and image angles than any one copy (measured in docs/model-card-0.4.md). ``tta`` counts the
+offsets, heights and image angles than any one copy (measured in docs/model-card.md). ``tta`` counts the
 copies: 1 (off), 2 (the tile and its half turn), 4 (+ the two mirrors) or 8 (every symmetry); the model
 runs that many times per tile.
 

@@ -116,7 +116,7 @@ class ModelConfig:
     offset_project: bool = False
     # Inference: per-building field offsets (``offset_field_rois``) multiplied by this gain. The field's
     # regression comes out short after a CPU-sized schedule (about 0.6 of the true length on roof cells),
-    # but on the default model a gain above 1 lowered the strict F1 (docs/model-card-0.4.md), so it keeps 1.
+    # but on the default model a gain above 1 lowered the strict F1 (docs/model-card.md), so it keeps 1.
     offset_field_gain: float = 1.0
     pbc_nadir_convs: int = 6  # paper 8
     mask_size: int = 28

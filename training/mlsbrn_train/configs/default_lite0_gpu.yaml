@@ -1,8 +1,8 @@
-# The one-shot GPU variant of default_lite0.yaml (scripts/train_default.sh --device cuda): the same
+# The one-shot GPU variant of default_lite0.yaml (scripts/train_lite0.sh --device cuda): the same
 # network, data and augmentation on 512 px tiles, batch 8, scenes rendered by 12 DataLoader workers
 # (the generator takes about 0.05-0.2 s per 512 px scene and augmentation on one core), sized for one run
 # of at most 9 minutes on one H100 with 16 CPU cores. NOT yet run on a GPU: no device was lent to the
-# session that wrote it (docs/model-card.md); the shipped file was trained on the CPU by default_lite0.yaml.
+# session that wrote it (docs/model-card.md).
 name: mlsbrn-default
 seed: 1
 log_every: 20
