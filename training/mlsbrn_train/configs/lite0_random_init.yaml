@@ -38,7 +38,7 @@ data:
     photometric: 0.5
     sensor: {roofs: 0.5, trees: 0.5, clutter: 0.5, pan: 0.5, haze: 0.3, blur: 0.4, noise: 0.5, jpeg: 0.3}
 schedule:
-  steps: 1500
+  steps: 1300
   batch_size: 2
   lr: 0.006
   warmup_iters: 150
