@@ -18,8 +18,6 @@ fi
 .venv/bin/python -m pip install -q --upgrade pip
 # torch/torchvision: on this project's x86_64 machines pip takes torch 2.14.1 + torchvision 0.29.1 from local disk.
 .venv/bin/python -m pip install -q -e ".[dev]"
-# what tests/examples needs to run examples/*.ipynb (a kernel, the runner, the figures' matplotlib)
-.venv/bin/python -m pip install -q "nbclient>=0.7" "nbformat>=5" ipykernel matplotlib
 
 echo "== lint (ruff)"
 .venv/bin/ruff check .

@@ -22,7 +22,7 @@ except ImportError as exc:  # pragma: no cover - depends on the environment
     if os.environ.get("CI") == "true":
         raise RuntimeError(f"CI=true but the notebook runner is missing: {exc}") from exc
     pytestmark = pytest.mark.skip(
-        reason=f"nbclient/nbformat not installed ({exc}); scripts/test.sh installs them"
+        reason=f"nbclient/nbformat not installed ({exc}); pip install -e '.[dev]' installs them"
     )
 
 

@@ -237,27 +237,19 @@ def finetune(
     val = ds / "val.json"
     has_val = val.is_file() and bool(json.loads(val.read_text()).get("images"))
     before = after = None
-    if evaluate and has_val:
-        before = evaluate_model(
-            ckpt_in,
-            data=str(val),
-            images=str(ds),
-            device=device,
-            tile_size=cfg.data.tile_size,
-            progress=False,
+
+    def on_val(ckpt):  # metrics of a checkpoint on the dataset's validation split
+        return evaluate_model(
+            ckpt, data=str(val), images=str(ds), device=device, tile_size=cfg.data.tile_size, progress=False
         )
+
+    if evaluate and has_val:
+        before = on_val(ckpt_in)
     out_dir.mkdir(parents=True, exist_ok=True)
     train(cfg, out_dir, device=device, progress=progress, tensorboard=False)
     ckpt_out = out_dir / "last.pt"
     if evaluate and has_val:
-        after = evaluate_model(
-            ckpt_out,
-            data=str(val),
-            images=str(ds),
-            device=device,
-            tile_size=cfg.data.tile_size,
-            progress=False,
-        )
+        after = on_val(ckpt_out)
     model = load_model(ckpt_out, "cpu")
     ds_info = {
         "path": str(ds),
