@@ -141,7 +141,8 @@ class FootprintEvaluator:
         """Add one image; returns the strict matches as indices into the *given* sequences.
 
         Offsets are ``[n, 2]`` pixels (roof - footprint), heights metres; each pair of optional
-        arguments is used when both sides are given.
+        arguments is used when both sides are given. Matches where either side's value is NaN
+        (missing) do not count in that error.
         """
         self.n_images += 1
         n_pred = len(pred_polys)
@@ -169,11 +170,13 @@ class FootprintEvaluator:
                 np.asarray(gt_offsets, float).reshape(-1, 2),
             )
             mi, mj = np.array(matches).T
-            self._offset_err.extend(np.hypot(*(po[mi] - go[mj]).T).tolist())
+            err = np.hypot(*(po[mi] - go[mj]).T)
+            self._offset_err.extend(err[np.isfinite(err)].tolist())  # a missing (NaN) offset: not measured
         if pred_heights is not None and gt_heights is not None and matches:
             ph, gh = np.asarray(pred_heights, float).reshape(-1), np.asarray(gt_heights, float).reshape(-1)
             mi, mj = np.array(matches).T
-            self._height_err.extend((ph[mi] - gh[mj]).tolist())
+            dh = ph[mi] - gh[mj]
+            self._height_err.extend(dh[np.isfinite(dh)].tolist())
         if pred_view is not None and gt_view is not None:
             self._angle_err.append(
                 float(angle_diff_deg(pred_view.offset_angle_deg, gt_view.offset_angle_deg))
@@ -273,6 +276,18 @@ class ErrorBudget:
 # --------------------------------------------------------------------------------------------------
 
 
+#: Fields of a building's offset (roof - footprint, pixels of the source image, x right, y down), as the
+#: synthetic truth (:func:`mlsbrn_geo.synthetic.io.write_truth_gpkg`) and ``mlsbrn reconstruct`` write them.
+OFFSET_FIELDS = ("offset_dx_px", "offset_dy_px")
+
+
+def _offsets(gdf: object) -> Optional[np.ndarray]:
+    """``[n, 2]`` offsets (px) from :data:`OFFSET_FIELDS`, or ``None`` when the layer lacks one of them."""
+    if not all(name in gdf.columns for name in OFFSET_FIELDS):
+        return None
+    return np.stack([gdf[name].to_numpy(dtype=float) for name in OFFSET_FIELDS], axis=1)
+
+
 def _read_buildings_layer(path: object, role: str) -> object:
     """Layer ``buildings`` of a vector file, or its only layer; :class:`InputError` otherwise."""
     from pathlib import Path
@@ -333,7 +348,7 @@ def _read_buildings_layer(path: object, role: str) -> object:
             )
     import pandas as pd
 
-    for name in ("height_m", "score"):
+    for name in ("height_m", "score", *OFFSET_FIELDS):
         if name in gdf.columns:
             v = pd.to_numeric(gdf[name], errors="coerce")
             if (v.isna() & gdf[name].notna()).any():
@@ -349,7 +364,9 @@ def evaluate_files(
 
     Both files are taken as one image; the prediction is reprojected to the truth's CRS, and both to a
     local UTM zone when that CRS is geographic, so IoU and ``min_area_m2`` are metric. Heights come
-    from a ``height_m`` field when both files have one; scores from ``score`` when present.
+    from a ``height_m`` field when both files have one; scores from ``score`` when present; offsets
+    (``offset_epe_px``) from :data:`OFFSET_FIELDS` when both files have them (pixels of the image both
+    were made from; empty values are not counted).
     """
     from .errors import InputError
 
@@ -370,6 +387,8 @@ def evaluate_files(
         list(pred.geometry),
         pred["score"].to_numpy(dtype=float) if "score" in pred.columns else None,
         list(truth.geometry),
+        pred_offsets=_offsets(pred),
+        gt_offsets=_offsets(truth),
         pred_heights=pred["height_m"].to_numpy(dtype=float) if has_h else None,
         gt_heights=truth["height_m"].to_numpy(dtype=float) if has_h else None,
     )
