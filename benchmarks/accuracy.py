@@ -26,11 +26,11 @@ from shapely import affinity
 from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.cli.synth import number_or_range
 from mlsbrn_geo.evaluate import ErrorBudget, FootprintEvaluator
-from mlsbrn_geo.geometry import ANGLE_MODES, ViewGeometry
 from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
 from mlsbrn_geo.synthetic.spec import BANDS, DTYPES
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
 from mlsbrn_geo.tta import TTA_CHOICES
+from mlsbrn_geo.view import ANGLE_MODES, ViewGeometry
 
 FIRST_SEED = 900_000  # the held-out test split; a validation split for choosing settings: --first-seed 800000
 

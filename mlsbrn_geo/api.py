@@ -23,11 +23,11 @@ import geopandas as gpd
 import numpy as np
 import rasterio
 
-from . import __version__, geometry
+from . import __version__
+from . import view as view_geometry
 from .buildings import BuildingOptions, assemble, finalise_tile, shift_roofs_by_height
 from .contract import ModelMetadata
 from .errors import InputError
-from .geometry import ANGLE_MODES, ViewGeometry
 from .model import OnnxModel, Predictor
 from .progress import CancelToken, ProgressCallback, check, report
 from .raster import RasterSource
@@ -45,6 +45,7 @@ from .tiling import (
     run_tile,
 )
 from .tta import TTA_CHOICES, with_tta
+from .view import ANGLE_MODES, ViewGeometry
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -94,7 +95,7 @@ class ReconstructionResult:
         The record names the image and the model by paths relative to the GeoPackage's folder (GDAL
         ``/vsi`` paths by their last part), or by absolute paths with ``absolute_paths``.
         """
-        from .export.gpkg import write_gpkg
+        from .writers.gpkg import write_gpkg
 
         t0 = time.perf_counter()
         run = self.run if absolute_paths else record_relative_to(self.run, Path(path).resolve().parent)
@@ -103,7 +104,7 @@ class ReconstructionResult:
         return Path(path)
 
     def cityjson_document(self, dem: Optional[PathLike] = None) -> Dict[str, Any]:
-        from .export.cityjson import build_cityjson, sample_dem
+        from .writers.cityjson import build_cityjson, sample_dem
 
         b = self.buildings
         if self.metric_crs is not None and b.crs is not None and b.crs != self.metric_crs:
@@ -123,7 +124,7 @@ class ReconstructionResult:
         self, path: PathLike, overwrite: bool = False, dem: Optional[PathLike] = None
     ) -> Dict[str, Any]:
         """CityJSON 2.0 LoD1.2 solids (metric CRS); returns the validation report."""
-        from .export.cityjson import write_cityjson
+        from .writers.cityjson import write_cityjson
 
         t0 = time.perf_counter()
         rep = write_cityjson(self.cityjson_document(dem), path, overwrite=overwrite)
@@ -131,7 +132,7 @@ class ReconstructionResult:
         return rep
 
     def to_obj(self, path: PathLike, overwrite: bool = False, dem: Optional[PathLike] = None) -> None:
-        from .export.obj import write_obj
+        from .writers.obj import write_obj
 
         write_obj(self.cityjson_document(dem), path, overwrite=overwrite)
 
@@ -332,7 +333,7 @@ def estimate_work(source: RasterSource, meta: ModelMetadata, overlap: int, tta: 
 def _angle_to_source_axes(sin_cos: Sequence[float], scale: Sequence[float]) -> float:
     """A tile-axes direction (sin, cos) -> degrees in source image axes (tiles are scaled, not rotated)."""
     s, c = float(sin_cos[0]), float(sin_cos[1])
-    return float(geometry.offset_angle_deg(np.array([c * scale[0], s * scale[1]])))
+    return float(view_geometry.offset_angle_deg(np.array([c * scale[0], s * scale[1]])))
 
 
 def _footprint_source(asked: Optional[str], meta: ModelMetadata) -> str:
@@ -499,11 +500,11 @@ def _run(
     md_source = "arguments" if params["off_nadir_deg"] is not None else vm.source
     if md_off is not None and (md_az is not None or vm.offset_angle_deg is not None):
         if md_az is not None and source.crs is not None:
-            ang = float(geometry.offset_angle_from_sensor_azimuth(md_az, source.metric_transform))
+            ang = float(view_geometry.offset_angle_from_sensor_azimuth(md_az, source.metric_transform))
         elif vm.offset_angle_deg is not None:
             ang = float(vm.offset_angle_deg)
         else:  # pixel coordinates, north assumed up
-            ang = float(geometry.offset_angle_from_sensor_azimuth(md_az, (1, 0, 0, 0, -1, 0)))
+            ang = float(view_geometry.offset_angle_from_sensor_azimuth(md_az, (1, 0, 0, 0, -1, 0)))
         md_view = ViewGeometry(float(md_off), ang, src_gsd)
     mode = params["angle_mode"]
     if mode == "metadata" and md_view is None:
@@ -537,7 +538,7 @@ def _run(
                 math.degrees(math.atan(max(tan_t, 0.0))), _angle_to_source_axes(sincos, plan.scale), src_gsd
             )
     if pred_view is None and len(merged["scores"]) and meta.module_on("height"):
-        on, ang = geometry.image_angles_from_offsets(
+        on, ang = view_geometry.image_angles_from_offsets(
             merged["offsets_model"], merged["heights"], float(meta.gsd_m)
         )
         if np.isfinite(on):
@@ -581,7 +582,7 @@ def _run(
     if pred_view is not None and md_view is not None:
         check_ = {
             "offset_angle_diff_deg": float(
-                geometry.angle_diff_deg(pred_view.offset_angle_deg, md_view.offset_angle_deg)
+                view_geometry.angle_diff_deg(pred_view.offset_angle_deg, md_view.offset_angle_deg)
             ),
             "off_nadir_diff_deg": abs(pred_view.off_nadir_deg - md_view.off_nadir_deg),
         }

@@ -20,11 +20,11 @@ import geopandas as gpd
 import numpy as np
 import shapely
 
-from . import geometry
-from .geometry import ViewGeometry
+from . import view as view_geometry
 from .regularise import regularise
 from .tiling import TileBuildings
 from .vectorize import pixel_to_map, reproject, translate
+from .view import ViewGeometry
 
 
 @dataclass
@@ -99,7 +99,7 @@ def shift_roofs_by_height(
     if source.crs is None:
         shift = off_src  # work space = source pixels
     else:
-        shift = geometry.pixel_vector_to_map(off_src, source.metric_transform)
+        shift = view_geometry.pixel_vector_to_map(off_src, source.metric_transform)
     feet = translate(merged["footprints"], -shift)
     merged["footprints"] = list(feet)
     merged["offsets_src"] = off_src
@@ -122,11 +122,13 @@ def assemble(
     pixel_mode = source.crs is None
     unit = float(model_gsd_m) if pixel_mode else 1.0
     offsets_src = np.asarray(merged["offsets_src"], dtype=np.float64).reshape(-1, 2)
-    offsets_m = geometry.pixel_vector_to_map(offsets_src, source.metric_transform) if n else np.zeros((0, 2))
+    offsets_m = (
+        view_geometry.pixel_vector_to_map(offsets_src, source.metric_transform) if n else np.zeros((0, 2))
+    )
     if pixel_mode:
         offsets_m = offsets_src * unit * np.array([1.0, -1.0])
     h_pred = np.asarray(merged["heights"], dtype=np.float64)
-    h_geom = geometry.height_from_offset(offsets_m, 1.0, view.off_nadir_deg) if n else np.zeros(0)
+    h_geom = view_geometry.height_from_offset(offsets_m, 1.0, view.off_nadir_deg) if n else np.zeros(0)
     height = h_pred if use_predicted_height else h_geom
     area = shapely.area(work_f) * unit**2 if n else np.zeros(0)
     roof_area = shapely.area(work_r) * unit**2 if n else np.zeros(0)

@@ -55,7 +55,8 @@ from shapely import affinity
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
-from . import __version__, geometry
+from . import __version__
+from . import view as view_geometry
 from .errors import InputError, OutputError
 from .progress import CancelToken, ProgressCallback, check, report
 from .raster import RasterSource, sidecar_path
@@ -821,7 +822,7 @@ def _match_roofs(
         r.roof = roof
         r.offset_source = "roofs"
         if r.height_m is None and tan > 1e-6:  # the height the offset implies (eq. 1)
-            east_north = geometry.pixel_vector_to_map(np.array(r.offset_src_px), src.metric_transform)
+            east_north = view_geometry.pixel_vector_to_map(np.array(r.offset_src_px), src.metric_transform)
             r.height_m = float(np.hypot(*east_north) / tan)
     return len(best), unmatched
 
@@ -832,11 +833,13 @@ def _offsets_from_view(records: List[BuildingRecord], src: RasterSource, view) -
         if r.height_m is None or r.offset_src_px is not None:
             continue
         if view.sensor_azimuth_deg is not None:
-            v = geometry.offset_from_view(
+            v = view_geometry.offset_from_view(
                 r.height_m, view.off_nadir_deg, view.sensor_azimuth_deg, src.metric_transform
             )
         else:
-            v = geometry.offset_from_height(r.height_m, src.gsd_m, view.off_nadir_deg, view.offset_angle_deg)
+            v = view_geometry.offset_from_height(
+                r.height_m, src.gsd_m, view.off_nadir_deg, view.offset_angle_deg
+            )
         r.offset_src_px = (float(v[0]), float(v[1]))
         r.offset_source = "view"
 
@@ -844,11 +847,13 @@ def _offsets_from_view(records: List[BuildingRecord], src: RasterSource, view) -
 def _tile_view(view, src: RasterSource, job: TileJob) -> Dict[str, float]:
     """Image angles of a tile (tile axes: the source axes scaled by the resampling, not rotated)."""
     if view.sensor_azimuth_deg is not None:
-        phi = float(geometry.offset_angle_from_sensor_azimuth(view.sensor_azimuth_deg, src.metric_transform))
+        phi = float(
+            view_geometry.offset_angle_from_sensor_azimuth(view.sensor_azimuth_deg, src.metric_transform)
+        )
     else:
         phi = float(view.offset_angle_deg)
     c, s = math.cos(math.radians(phi)), math.sin(math.radians(phi))
-    phi_tile = float(geometry.offset_angle_deg(np.array([c / job.scale[0], s / job.scale[1]])))
+    phi_tile = float(view_geometry.offset_angle_deg(np.array([c / job.scale[0], s / job.scale[1]])))
     return {"off_nadir_deg": round(float(view.off_nadir_deg), 6), "offset_angle_deg": round(phi_tile, 6)}
 
 

@@ -30,7 +30,7 @@ from rasterio.enums import ColorInterp, Resampling
 from rasterio.errors import RasterioError
 from rasterio.windows import Window
 
-from . import geometry
+from . import view as view_geometry
 from .errors import InputError
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -314,7 +314,7 @@ class RasterSource:
             self.metric_transform = Affine(a, b, c, d, e, f)
         m = self.metric_transform
         self.gsd_xy_m = (math.hypot(m.a, m.d), math.hypot(m.b, m.e))
-        self.gsd_m = geometry.gsd_from_transform(m)
+        self.gsd_m = view_geometry.gsd_from_transform(m)
 
     def _scene_stretch(self, pct: Tuple[float, float]) -> List[Stretch]:
         ds = self.ds
@@ -464,9 +464,9 @@ def _imd_view(tags: Dict[str, Any]) -> ViewMetadata:
     az = _float(low.get("meansataz"))
     off = None
     if el is not None:
-        off = float(geometry.ground_incidence_from_elevation(el))
+        off = float(view_geometry.ground_incidence_from_elevation(el))
     elif onv is not None:
-        off = float(geometry.ground_incidence_from_satellite_off_nadir(onv))
+        off = float(view_geometry.ground_incidence_from_satellite_off_nadir(onv))
     return ViewMetadata(off_nadir_deg=off, sensor_azimuth_deg=az, source="IMD")
 
 
@@ -486,7 +486,7 @@ def _dimap_view(tags: Dict[str, Any]) -> ViewMetadata:
     if off is None:
         va = find("viewing_angle")
         off = (
-            float(geometry.ground_incidence_from_satellite_off_nadir(va, 694_000.0))
+            float(view_geometry.ground_incidence_from_satellite_off_nadir(va, 694_000.0))
             if va is not None
             else None
         )

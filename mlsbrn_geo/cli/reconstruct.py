@@ -8,12 +8,12 @@ from pathlib import Path
 from typing import List, Optional
 
 from ..errors import InputError
-from ..geometry import ANGLE_MODES
 from ..io_atomic import OutputTransaction, check_outputs
 from ..progress import TqdmProgress
 from ..regularise import METHODS
 from ..tiling import FOOTPRINT_SOURCES
 from ..tta import TTA_CHOICES
+from ..view import ANGLE_MODES
 
 
 def _bands(text: Optional[str]) -> Optional[List[int]]:

@@ -18,7 +18,7 @@ import numpy as np
 from affine import Affine
 
 from ..errors import InputError
-from ..geometry import (
+from ..view import (
     ViewGeometry,
     map_vector_to_pixel,
     sensor_azimuth_from_offset_angle,

@@ -10,7 +10,7 @@ import shapely
 from affine import Affine
 from shapely.geometry import Polygon
 
-from ..geometry import ViewGeometry
+from ..view import ViewGeometry
 from .render import SceneModel, build_model, render_window
 from .spec import SceneSpec
 

@@ -20,7 +20,7 @@ from rasterio import features
 from rasterio.crs import CRS
 from shapely.geometry import Polygon, box
 
-from mlsbrn_geo import geometry
+from mlsbrn_geo import view as view_geometry
 from mlsbrn_geo.contract import ModelMetadata
 from mlsbrn_geo.model import TileDetections
 from mlsbrn_geo.raster import RasterSource
@@ -134,7 +134,7 @@ def write_scene(
     else:
         feet = list(footprints_px)
     hs = np.asarray(heights if heights is not None else rng.uniform(6.0, 30.0, len(feet)), dtype=np.float64)
-    off = geometry.offset_from_view(hs, off_nadir_deg, sensor_azimuth_deg, tuple(metric)[:6])
+    off = view_geometry.offset_from_view(hs, off_nadir_deg, sensor_azimuth_deg, tuple(metric)[:6])
     roofs = [shapely.transform(f, lambda c, d=d: c + d) for f, d in zip(feet, off)]
     # Render something plausible (walls dark, roofs bright); the oracle does not look at pixels.
     img = np.full((size, size), 60, dtype=np.float64)
@@ -238,7 +238,7 @@ class Oracle:
         k = len(boxes)
         t = self.truth
         ang = math.radians(
-            float(geometry.offset_angle_from_sensor_azimuth(t.sensor_azimuth_deg, (1, 0, 0, 0, -1, 0)))
+            float(view_geometry.offset_angle_from_sensor_azimuth(t.sensor_azimuth_deg, (1, 0, 0, 0, -1, 0)))
         )
         if k:
             mean = np.mean([o / max(np.hypot(*o), 1e-9) for o in offs], axis=0)

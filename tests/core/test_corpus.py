@@ -315,9 +315,9 @@ def _raise_after_partial(exc: BaseException) -> Callable:
 def _fault(name: str, monkeypatch, out: Path) -> None:
     import geopandas as gpd
 
-    import mlsbrn_geo.export.cityjson as cj
-    import mlsbrn_geo.export.gpkg as gp
-    import mlsbrn_geo.export.obj as ob
+    import mlsbrn_geo.writers.cityjson as cj
+    import mlsbrn_geo.writers.gpkg as gp
+    import mlsbrn_geo.writers.obj as ob
 
     enospc = OSError(errno.ENOSPC, "No space left on device")
     if name == "cityjson_enospc":
@@ -483,7 +483,7 @@ def _check_stderr(c: Dict[str, Any], code: int, err: str) -> None:
 def _extra(name: str, out: Path, res: Dict[str, Path], stdout: str) -> None:
     import geopandas as gpd
 
-    from mlsbrn_geo.export.gpkg import read_run_record
+    from mlsbrn_geo.writers.gpkg import read_run_record
 
     if name == "consistent_set":
         n = len(gpd.read_file(out / "b.gpkg", layer="buildings"))

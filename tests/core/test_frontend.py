@@ -12,11 +12,11 @@ from rasterio.transform import from_origin
 from mlsbrn_geo import frontend
 from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.errors import InputError
-from mlsbrn_geo.geometry import ANGLE_MODES
 from mlsbrn_geo.raster import RasterSource
 from mlsbrn_geo.regularise import METHODS
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
 from mlsbrn_geo.tta import TTA_CHOICES
+from mlsbrn_geo.view import ANGLE_MODES
 
 
 def test_every_option_is_a_keyword_of_reconstruct_with_its_default():

@@ -9,7 +9,7 @@ import mlsbrn_geo
 
 def test_core_imports_without_torch():
     modules = [m.name for m in pkgutil.walk_packages(mlsbrn_geo.__path__, "mlsbrn_geo.")]
-    assert "mlsbrn_geo.geometry" in modules
+    assert "mlsbrn_geo.view" in modules
     code = (
         "import sys, importlib\n"
         "sys.modules['torch'] = None; sys.modules['torchvision'] = None; sys.modules['mlsbrn_train'] = None\n"

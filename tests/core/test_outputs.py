@@ -18,8 +18,8 @@ from shapely.geometry import Polygon, box
 
 from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.errors import OutputError
-from mlsbrn_geo.export.cityjson import build_cityjson, check_solids, find_schema, validate_cityjson
-from mlsbrn_geo.export.gpkg import read_run_record
+from mlsbrn_geo.writers.cityjson import build_cityjson, check_solids, find_schema, validate_cityjson
+from mlsbrn_geo.writers.gpkg import read_run_record
 
 FIELDS = [
     "id",

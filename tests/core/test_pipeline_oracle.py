@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from _scenes import Oracle, match_ious, write_scene
 
-from mlsbrn_geo import geometry
+from mlsbrn_geo import view as view_geometry
 from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.errors import Cancelled, InputError
 from mlsbrn_geo.progress import CancelToken
@@ -100,8 +100,8 @@ def test_predicted_angles_without_metadata(tmp_path):
     res = reconstruct(truth.path, Oracle(truth))
     assert res.angle_source == "predicted"
     assert abs(res.view.off_nadir_deg - 28.0) < 0.5
-    expect = float(geometry.offset_angle_from_sensor_azimuth(120.0, tuple(truth.transform)[:6]))
-    assert geometry.angle_diff_deg(res.view.offset_angle_deg, expect) < 1.0
+    expect = float(view_geometry.offset_angle_from_sensor_azimuth(120.0, tuple(truth.transform)[:6]))
+    assert view_geometry.angle_diff_deg(res.view.offset_angle_deg, expect) < 1.0
     _check(res, truth)
     oracle = Oracle(truth)
     with pytest.raises(InputError, match="view metadata"):

@@ -7,7 +7,7 @@ from shapely.affinity import translate
 from shapely.geometry import Polygon, box
 
 from mlsbrn_geo.evaluate import FootprintEvaluator, iou_matrix, match_greedy
-from mlsbrn_geo.geometry import ViewGeometry
+from mlsbrn_geo.view import ViewGeometry
 
 
 def squares(n, size=40.0, gap=100.0):

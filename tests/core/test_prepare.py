@@ -20,7 +20,7 @@ import shapely
 from affine import Affine
 from shapely.geometry import Polygon, box
 
-from mlsbrn_geo import geometry
+from mlsbrn_geo import view as view_geometry
 from mlsbrn_geo.cli import main
 from mlsbrn_geo.errors import Cancelled, InputError
 from mlsbrn_geo.prepare import prepare_dataset
@@ -177,7 +177,7 @@ def test_alignment_levels_and_offsets(inputs):
             else:
                 assert "building_height" not in a
             if rec["supervision_level"] == "OH":
-                v = geometry.offset_from_view(
+                v = view_geometry.offset_from_view(
                     levels[fid] * 3.0, OFF_NADIR, AZIMUTH, (GSD, 0, X0, 0, -GSD, Y0)
                 )
                 sx = rec["transform"][0] / GSD
@@ -385,7 +385,7 @@ def test_roofs_without_heights_take_the_view_height(inputs, tmp_path):
     img, _, _ = inputs
     polys, _ = _footprints_utm()
     feet = polys[1:4]
-    v = geometry.offset_from_view(9.0, OFF_NADIR, AZIMUTH, (1, 0, 0, 0, 1, 0))  # metres east / north
+    v = view_geometry.offset_from_view(9.0, OFF_NADIR, AZIMUTH, (1, 0, 0, 0, 1, 0))  # metres east / north
     roofs = [shapely.affinity.translate(p, v[0], v[1]) for p in feet]
     fp = _geojson(tmp_path / "f.geojson", feet, [None] * 3)
     gpd.GeoDataFrame(geometry=roofs, crs=UTM).to_file(tmp_path / "r.geojson")

@@ -18,7 +18,6 @@ from shapely.geometry import Polygon, box
 from shapely.strtree import STRtree
 
 from mlsbrn_geo.errors import InputError, OutputError
-from mlsbrn_geo.geometry import angle_diff_deg, map_vector_to_pixel, offset_angle_deg
 from mlsbrn_geo.synthetic import (
     CLASS_FACADE,
     CLASS_ROOF,
@@ -34,6 +33,7 @@ from mlsbrn_geo.synthetic import (
     write_dataset,
     write_scene,
 )
+from mlsbrn_geo.view import angle_diff_deg, map_vector_to_pixel, offset_angle_deg
 
 CASES = [
     (0, "suburb", 0.3, 12.0),

@@ -136,7 +136,7 @@ def test_button_opens_the_dialog_and_the_task_adds_the_styled_layers(
     assert all(layer.id() in QgsProject.instance().mapLayers() for layer in plugin.added_layers)
     buildings, roofs = _result_layers(scene.n_buildings)
     assert out.is_file() and buildings.source() == f"{out}|layername=buildings"
-    from mlsbrn_geo.export.gpkg import read_run_record
+    from mlsbrn_geo.writers.gpkg import read_run_record
 
     assert read_run_record(out)["parameters"]["min_area_m2"] == 4.0
     assert any(f"{scene.n_buildings} buildings added" in text for _, text, _ in iface.bar.messages)

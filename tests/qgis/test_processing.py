@@ -121,7 +121,7 @@ def test_parameters_reach_the_core(plugin, scene, tmp_path):
         },
     )  # fmt: skip
     assert 0 < results["N_BUILDINGS"] < scene.n_buildings
-    from mlsbrn_geo.export.gpkg import read_run_record
+    from mlsbrn_geo.writers.gpkg import read_run_record
 
     params = read_run_record(out)["parameters"]
     assert params["score_threshold"] == pytest.approx(0.9)
@@ -230,6 +230,8 @@ def test_evaluate_against_reference_footprints(plugin, scene, tmp_path):
     )
     assert results["F1"] > 0.8 and results["PRECISION"] > 0.8 and results["RECALL"] > 0.8
     assert results["HEIGHT_MAE_M"] is None or results["HEIGHT_MAE_M"] < 1.0
+    # the truth and the reconstruct output both carry offset_dx_px / offset_dy_px: the error is measured
+    assert isinstance(results["OFFSET_EPE_PX"], float) and 0.0 <= results["OFFSET_EPE_PX"] < 2.0
     saved = json.loads(report.read_text())
     assert saved["strict"]["f1"] == pytest.approx(results["F1"])
 

@@ -13,7 +13,7 @@ from mlsbrn_train.data.targets import rasterize, to_targets
 from shapely.geometry import Polygon
 from train_fixtures import toy_sample, write_bonai
 
-from mlsbrn_geo import geometry
+from mlsbrn_geo import view as view_geometry
 from mlsbrn_geo.errors import InputError
 
 
@@ -105,7 +105,9 @@ def _check_consistent(s):
     for b in s.buildings:
         np.testing.assert_allclose(b.roof, b.footprint + b.offset_px[None], atol=1e-9)
     mean = np.mean([b.offset_px / np.hypot(*b.offset_px) for b in s.buildings], axis=0)
-    assert float(geometry.angle_diff_deg(geometry.offset_angle_deg(mean), s.offset_angle_deg)) < 1e-6
+    assert (
+        float(view_geometry.angle_diff_deg(view_geometry.offset_angle_deg(mean), s.offset_angle_deg)) < 1e-6
+    )
 
 
 def _roof_pixel_mean(s):
@@ -125,13 +127,14 @@ def test_geometric_augmentations_keep_offsets_and_angles(op):
     assert _roof_pixel_mean(out) == pytest.approx(_roof_pixel_mean(s), abs=2.0)
     if op == "hflip":
         np.testing.assert_allclose(out.buildings[0].offset_px, s.buildings[0].offset_px * [-1, 1])
-        assert out.offset_angle_deg == pytest.approx(float(geometry.wrap_deg(180 - s.offset_angle_deg)))
+        assert out.offset_angle_deg == pytest.approx(float(view_geometry.wrap_deg(180 - s.offset_angle_deg)))
     if op == "rot2":
-        assert out.offset_angle_deg == pytest.approx(float(geometry.wrap_deg(s.offset_angle_deg + 180)))
+        assert out.offset_angle_deg == pytest.approx(float(view_geometry.wrap_deg(s.offset_angle_deg + 180)))
     # heights and off-nadir untouched: eq. (1) still holds
     for b in out.buildings:
         np.testing.assert_allclose(
-            np.hypot(*b.offset_px), geometry.offset_magnitude_px(b.height_m, out.gsd_m, out.off_nadir_deg)
+            np.hypot(*b.offset_px),
+            view_geometry.offset_magnitude_px(b.height_m, out.gsd_m, out.off_nadir_deg),
         )
 
 
@@ -144,7 +147,7 @@ def test_scale_jitter_updates_gsd():
         assert out.gsd_m == pytest.approx(s.gsd_m / f, rel=1e-2)
         assert out.buildings
         for b in out.buildings:
-            h = float(geometry.height_from_offset(b.offset_px, out.gsd_m, out.off_nadir_deg))
+            h = float(view_geometry.height_from_offset(b.offset_px, out.gsd_m, out.off_nadir_deg))
             assert h == pytest.approx(b.height_m, rel=1e-2)
 
 

@@ -10,7 +10,7 @@ from mlsbrn_train.model import build_model
 from mlsbrn_train.model import heads as H
 from train_fixtures import toy_sample, with_level
 
-from mlsbrn_geo.geometry import ViewGeometry
+from mlsbrn_geo.view import ViewGeometry
 
 TINY = dict(
     backbone="tiny", fpn_channels=32, anchor_scale=4.0, roi_batch_per_image=64, rpn_batch_per_image=64

@@ -7,7 +7,7 @@ import numpy as np
 from mlsbrn_train.data.sample import BuildingSample, Sample
 from shapely.geometry import Polygon
 
-from mlsbrn_geo.geometry import ViewGeometry
+from mlsbrn_geo.view import ViewGeometry
 
 
 def toy_sample(

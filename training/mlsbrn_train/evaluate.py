@@ -21,8 +21,8 @@ from shapely.geometry import Polygon, box
 from mlsbrn_geo.contract import INPUT_NAME, OUTPUT_NAMES, ModelMetadata
 from mlsbrn_geo.errors import InputError
 from mlsbrn_geo.evaluate import FootprintEvaluator
-from mlsbrn_geo.geometry import ViewGeometry, wrap_deg
 from mlsbrn_geo.io_atomic import atomic_path
+from mlsbrn_geo.view import ViewGeometry, wrap_deg
 
 from .data.sample import Sample
 

@@ -15,7 +15,7 @@ same loss when a batch holds one level.
 
 Pseudo building boxes replace the building box for images without offsets:
 
-* X^H: ``v`` with ``|v| = h * tan(theta_pred) / gsd`` (eq. 1, via :mod:`mlsbrn_geo.geometry`) and direction
+* X^H: ``v`` with ``|v| = h * tan(theta_pred) / gsd`` (eq. 1, via :mod:`mlsbrn_geo.view`) and direction
   from the predicted (sin, cos) of the PBC head, both detached; pseudo roof box = footprint box + v;
   pseudo building box = union of the two, clipped to the image.
 * X^N: the footprint box enlarged about its centre by ``(fw * w, fh * h)`` (reference 1.2 x 2.0), clipped.
@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from mlsbrn_geo import geometry
+from mlsbrn_geo import view as view_geometry
 
 LEVEL_INDEX = {"OH": 0, "H": 1, "N": 2}
 
@@ -77,9 +77,9 @@ def pseudo_offsets_h(
     sin_phi, cos_phi = float(sincos[0]), float(sincos[1])
     phi_deg = float(np.degrees(np.arctan2(sin_phi, cos_phi)))
     theta_deg = float(np.degrees(np.arctan(min(max(tan_off_nadir, 0.0), MAX_TAN))))
-    return geometry.offset_from_height(np.asarray(heights_m, np.float64), gsd_m, theta_deg, phi_deg).reshape(
-        -1, 2
-    )
+    return view_geometry.offset_from_height(
+        np.asarray(heights_m, np.float64), gsd_m, theta_deg, phi_deg
+    ).reshape(-1, 2)
 
 
 def clip_boxes(boxes: Tensor, size_hw: Tuple[int, int]) -> Tensor:

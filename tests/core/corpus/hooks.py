@@ -31,7 +31,7 @@ def install(hook: str, flags: Path) -> None:
 
         api.run_tile = slow
     elif hook == "slow_gpkg":
-        import mlsbrn_geo.export.gpkg as gpkg
+        import mlsbrn_geo.writers.gpkg as gpkg
 
         real_run = gpkg._write_run
 

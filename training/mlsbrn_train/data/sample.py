@@ -11,7 +11,7 @@ from typing import List, Optional
 
 import numpy as np
 
-from mlsbrn_geo import geometry
+from mlsbrn_geo import view as view_geometry
 
 from ..levels import level_of
 
@@ -59,7 +59,7 @@ class Sample:
         if self.has_offsets and self.has_heights and self.buildings:
             offs = np.array([b.offset_px for b in self.buildings], dtype=np.float64).reshape(-1, 2)
             hs = np.array([b.height_m for b in self.buildings], dtype=np.float64)
-            theta, phi = geometry.image_angles_from_offsets(offs, hs, self.gsd_m)
+            theta, phi = view_geometry.image_angles_from_offsets(offs, hs, self.gsd_m)
             if np.isfinite(theta) and np.isfinite(phi):
                 return theta, phi
         return None, None

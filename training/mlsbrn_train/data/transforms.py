@@ -2,7 +2,7 @@
 
 Each transform maps the image, every polygon vertex and every offset vector with the same map; the
 stated image offset angle is re-derived from the transformed unit vector with
-:func:`mlsbrn_geo.geometry.offset_angle_deg`, and scale changes update the GSD (metres per pixel), so
+:func:`mlsbrn_geo.view.offset_angle_deg`, and scale changes update the GSD (metres per pixel), so
 heights (metres) and the off-nadir angle are unchanged.
 """
 
@@ -15,7 +15,7 @@ import cv2
 import numpy as np
 from shapely.geometry import Polygon, box
 
-from mlsbrn_geo import geometry
+from mlsbrn_geo import view as view_geometry
 
 from ..config import AugmentConfig
 from .sample import BuildingSample, Sample
@@ -39,7 +39,7 @@ def _map_sample(
     angle = s.offset_angle_deg
     if angle is not None:
         phi = np.radians(angle)
-        angle = float(geometry.offset_angle_deg(vec(np.array([[np.cos(phi), np.sin(phi)]]))[0]))
+        angle = float(view_geometry.offset_angle_deg(vec(np.array([[np.cos(phi), np.sin(phi)]]))[0]))
     return s.copy(image=image, buildings=buildings, offset_angle_deg=angle, gsd_m=gsd_m or s.gsd_m)
 
 

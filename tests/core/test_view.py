@@ -8,7 +8,7 @@ from affine import Affine
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from mlsbrn_geo import geometry as g
+from mlsbrn_geo import view as g
 
 heights = st.floats(1.0, 300.0)
 gsds = st.floats(0.2, 2.0)
