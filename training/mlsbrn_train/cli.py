@@ -1,4 +1,4 @@
-"""``mlsbrn-train``: train, evaluate, export, split, finetune.
+"""``mlsbrn-train``: train, evaluate, export, split, finetune, import-onnx.
 
 Expected problems raise :class:`mlsbrn_geo.errors.MlsbrnError` and print as one line with a non-zero exit.
 """
@@ -129,6 +129,17 @@ def _cmd_finetune(args) -> int:
     print(res.table())
     print(
         f"wrote {res.model} (base {res.base['name']} step {res.base['step']}, {res.steps} steps) and {res.checkpoint}"
+    )
+    return 0
+
+
+def _cmd_import_onnx(args) -> int:
+    from .onnx_weights import checkpoint_from_onnx
+
+    rep = checkpoint_from_onnx(args.model, args.output, config=args.config, overwrite=args.overwrite)
+    print(
+        f"wrote {args.output}: {len(rep.named)} weights by name, {len(rep.norms)} norm weights traced, "
+        f"{len(rep.fresh)} not in the graph (fresh: parts the exported model does not run)"
     )
     return 0
 
@@ -277,6 +288,17 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--quiet", action="store_true", help="no progress bar")
     f.add_argument("--threads", type=int, default=None, help="torch CPU threads")
     f.set_defaults(func=_cmd_finetune)
+
+    i = sub.add_parser(
+        "import-onnx", help="rebuild a training checkpoint from an exported model's weights (e.g. the default)"
+    )
+    i.add_argument("model", metavar="MODEL.onnx")
+    i.add_argument("-o", "--output", required=True, metavar="CKPT.pt")
+    i.add_argument(
+        "--config", default=None, help="the YAML the model was trained with (default: the shipped recipe's)"
+    )
+    i.add_argument("--overwrite", action="store_true")
+    i.set_defaults(func=_cmd_import_onnx)
     return p
 
 
