@@ -22,7 +22,7 @@ MASK_SIZE = 28
 @dataclass
 class SceneFiles:
     image: Path  # GeoTIFF
-    truth: Path  # GeoPackage, layer "buildings" (footprints in map coordinates, height_m)
+    truth: Path  # GeoPackage, layer "buildings" (footprints in map coordinates, height_m, offset_dx/dy_px)
     model: Path  # oracle ONNX
     crs: str
     n_buildings: int
@@ -109,10 +109,17 @@ def make_scene(
         dst.write(np.moveaxis(img, 2, 0))
     t = scene.transform
     matrix = [t.a, t.b, t.d, t.e, t.c, t.f]
-    truth = gpd.GeoDataFrame(
-        {"id": [b.id for b in inside], "height_m": [b.height_m for b in inside]},
-        geometry=[affinity.affine_transform(b.footprint, matrix) for b in inside],
-        crs=scene.crs,
+    truth = (
+        gpd.GeoDataFrame(  # the fields of the generator's truth (mlsbrn_geo.synthetic.io.write_truth_gpkg)
+            {
+                "id": [b.id for b in inside],
+                "height_m": [b.height_m for b in inside],
+                "offset_dx_px": [b.offset_px[0] for b in inside],
+                "offset_dy_px": [b.offset_px[1] for b in inside],
+            },
+            geometry=[affinity.affine_transform(b.footprint, matrix) for b in inside],
+            crs=scene.crs,
+        )
     )
     truth_path = folder / "truth.gpkg"
     truth.to_file(truth_path, layer="buildings", driver="GPKG")

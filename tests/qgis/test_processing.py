@@ -241,7 +241,7 @@ def test_evaluate_accepts_layers_that_are_not_plain_files(plugin, scene, tmp_pat
 
     out = tmp_path / "pred.gpkg"
     _run("mlsbrn:reconstruct", {"INPUT": str(scene.image), "MODEL": str(scene.model), "OUTPUT": str(out)})
-    truth = QgsVectorLayer(str(scene.truth), "truth", "ogr")
+    truth = QgsVectorLayer(f"{scene.truth}|layername=buildings", "truth", "ogr")
     memory = truth.materialize(QgsFeatureRequest())  # a memory layer: no file behind it
     half = QgsVectorLayer(f"{out}|layername=buildings", "pred", "ogr")
     keep = sorted(f["id"] for f in half.getFeatures())[: scene.n_buildings // 2]
