@@ -500,26 +500,36 @@ def generate_layout(
             patches.append(
                 Patch(block_w, "yard", palette.yard_rgbs[int(rng.integers(len(palette.yard_rgbs)))])
             )
-            cut_x = _split(bx1 - bx0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + bx0
-            cut_y = _split(by1 - by0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + by0
-            lot_boxes: List[Rect] = []
-            reach = reaches.get(p.height_m[1]) or reaches.setdefault(p.height_m[1], keep(p.height_m[1]))
-            lot_touches = _lots_touch(cut_x, cut_y, r00, r01, r10, r11, cx, cy, reach)
-            pending: List[_Pending] = []
-            block_pts: List[Tuple[float, float]] = []  # grid-frame points of the block's buildings
-            for a in range(len(cut_x) - 1):
-                for b in range(len(cut_y) - 1):
-                    if fast.random() > p.occupancy or not lot_touches[a][b]:
-                        continue
-                    lot = (cut_x[a], cut_y[b], cut_x[a + 1], cut_y[b + 1])
-                    made = _lot_building(
-                        fast, lot, p, bstyle, px, palette, rot, block_pts, len(buildings), detail, gable_dirs
-                    )
-                    if made is None:
-                        continue
-                    lot_boxes.append(made[1])
-                    buildings.append(made[0].building)
-                    pending.append(made[0])
+            if bstyle == "terraced":  # attached rows along the streets (synthetic/terraced.py)
+                from .terraced import terrace_block
+
+                block_pts: List[Tuple[float, float]] = []
+                pending, lot_boxes = terrace_block(
+                    rng, (bx0, by0, bx1, by1), p, px, palette, rot, block_pts, len(buildings)
+                )
+                buildings.extend(q.building for q in pending)
+            else:
+                pending, lot_boxes, block_pts = _lot_buildings(
+                    fast,
+                    rng,
+                    (bx0, by0, bx1, by1),
+                    p,
+                    bstyle,
+                    px,
+                    palette,
+                    rot,
+                    r00,
+                    r01,
+                    r10,
+                    r11,
+                    cx,
+                    cy,
+                    reaches,
+                    keep,
+                    buildings,
+                    detail,
+                    gable_dirs,
+                )
             if pending:
                 _place(pending, to_world(np.asarray(block_pts, dtype=np.float64)))
             if detail and p.trees > 0:
@@ -564,6 +574,53 @@ def _lots_touch(
         & (np.minimum(np.minimum(ys[0], ys[1]), np.minimum(ys[2], ys[3])) <= k[3])
     )
     return ok.tolist()
+
+
+def _lot_buildings(
+    fast: FastUniform,
+    rng: np.random.Generator,
+    block: Rect,
+    p: StyleParams,
+    style: str,
+    px: float,
+    palette: Palette,
+    rot: np.ndarray,
+    r00: float,
+    r01: float,
+    r10: float,
+    r11: float,
+    cx: float,
+    cy: float,
+    reaches: Dict[float, Rect],
+    keep: Callable[[float], Rect],
+    buildings: List[LayoutBuilding],
+    detail: bool,
+    gable_dirs: Dict[Tuple[float, float, float], List[np.ndarray]],
+) -> Tuple[List[_Pending], List[Rect], List[Tuple[float, float]]]:
+    """The buildings of one block cut into lots (grid frame ``block``), appended to ``buildings``:
+    ``(pending buildings, their lot-frame boxes, the block's grid-frame points)``."""
+    bx0, by0, bx1, by1 = block
+    cut_x = _split(bx1 - bx0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + bx0
+    cut_y = _split(by1 - by0, (p.lot_m[0] * px, p.lot_m[1] * px), rng) + by0
+    lot_boxes: List[Rect] = []
+    reach = reaches.get(p.height_m[1]) or reaches.setdefault(p.height_m[1], keep(p.height_m[1]))
+    lot_touches = _lots_touch(cut_x, cut_y, r00, r01, r10, r11, cx, cy, reach)
+    pending: List[_Pending] = []
+    block_pts: List[Tuple[float, float]] = []  # grid-frame points of the block's buildings
+    for a in range(len(cut_x) - 1):
+        for b in range(len(cut_y) - 1):
+            if fast.random() > p.occupancy or not lot_touches[a][b]:
+                continue
+            lot = (cut_x[a], cut_y[b], cut_x[a + 1], cut_y[b + 1])
+            made = _lot_building(
+                fast, lot, p, style, px, palette, rot, block_pts, len(buildings), detail, gable_dirs
+            )
+            if made is None:
+                continue
+            lot_boxes.append(made[1])
+            buildings.append(made[0].building)
+            pending.append(made[0])
+    return pending, lot_boxes, block_pts
 
 
 def _lot_building(
@@ -824,11 +881,3 @@ def _parking_cars(rng, block: Rect, px: float, palette: Palette, to_world) -> Ca
     gx, gy = np.meshgrid(xs, ys)
     take = rng.random(gx.shape) < fill
     return _cars(rng, gx[take], gy[take], False, px, palette, to_world)
-
-
-def style_stats(layout: Layout) -> Dict[str, int]:
-    """Building counts per shape (for reports)."""
-    out: Dict[str, int] = {}
-    for b in layout.buildings:
-        out[b.shape] = out.get(b.shape, 0) + 1
-    return out

@@ -13,8 +13,13 @@ import numpy as np
 
 from ..errors import InputError
 
-#: City styles: low-rise suburb, mid-rise blocks, dense high-rise up to 250 m, and a per-block mix.
+#: City styles: low-rise suburb, mid-rise blocks, dense high-rise up to 250 m, and a per-block mix. The
+#: held-out benchmark splits (benchmarks/accuracy.py) are made of these four.
 STYLES: Tuple[str, ...] = ("suburb", "midrise", "highrise", "mixed")
+#: Styles added after the benchmark splits were fixed: attached terraced rows (synthetic/terraced.py).
+EXTRA_STYLES: Tuple[str, ...] = ("terraced",)
+#: Every style a scene can have.
+ALL_STYLES: Tuple[str, ...] = STYLES + EXTRA_STYLES
 
 BANDS = ("rgb", "pan")
 DTYPES = ("uint8", "uint16")
@@ -88,6 +93,23 @@ STYLE_PARAMS: Dict[str, StyleParams] = {
         park=0.05,
         parking=0.04,
     ),
+    # lot_m: house widths along a row; gable: probability that a row has a gabled roof (else flat);
+    # height_m bounds the rows' heights (terraced.py draws them); fill and shapes are not used
+    "terraced": StyleParams(
+        block_m=(55.0, 110.0),
+        road_m=(6.0, 10.0),
+        lot_m=(4.5, 7.0),
+        height_m=(5.0, 15.0),
+        height_median_m=9.0,
+        height_sigma=0.2,
+        fill=(1.0, 1.0),
+        occupancy=0.97,
+        shapes={"rect": 1.0},
+        gable=0.65,
+        trees=0.6,
+        park=0.04,
+        parking=0.03,
+    ),
 }
 
 
@@ -147,8 +169,8 @@ class SceneSpec:
             raise InputError(f"size {self.size} is too small; give at least 16 x 16 pixels")
         if h * w > 65536 * 65536:
             raise InputError(f"size {self.size} is too large; the limit is 65536 x 65536 pixels")
-        if self.style not in STYLES:
-            raise InputError(f"unknown style {self.style!r}; choose one of {', '.join(STYLES)}")
+        if self.style not in ALL_STYLES:
+            raise InputError(f"unknown style {self.style!r}; choose one of {', '.join(ALL_STYLES)}")
         if not (0.3 - 1e-9 <= float(self.gsd_m) <= 1.0 + 1e-9):
             raise InputError(f"gsd_m={self.gsd_m} is out of range; give 0.3 .. 1.0 metres per pixel")
         if not (0.0 <= float(self.off_nadir_deg) <= 45.0):
