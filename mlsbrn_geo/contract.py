@@ -38,6 +38,8 @@ import numbers
 from dataclasses import asdict, dataclass, field
 from typing import Any, Callable, Dict, List, Mapping, Optional, Tuple
 
+from .options import FOOTPRINT_SOURCES, TTA_CHOICES
+
 SCHEMA_VERSION = 1
 SCHEMA_KEY = "mlsbrn_schema_version"
 METADATA_KEY = "mlsbrn_metadata"
@@ -83,9 +85,9 @@ class Normalisation:
 
 
 #: Footprint sources a model may name as its best (``roof_height`` needs the image's view, not the model's).
-MODEL_FOOTPRINT_SOURCES = ("rofe", "roof_offset")
-#: Numbers of test-time copies of a tile (:mod:`mlsbrn_geo.tta`).
-MODEL_TTA_CHOICES = (1, 2, 4, 8)
+MODEL_FOOTPRINT_SOURCES = tuple(s for s in FOOTPRINT_SOURCES if s != "roof_height")
+#: Numbers of test-time copies of a tile (:mod:`mlsbrn_geo.tta`; allowed values: :mod:`mlsbrn_geo.options`).
+MODEL_TTA_CHOICES = TTA_CHOICES
 
 
 @dataclass

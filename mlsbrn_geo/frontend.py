@@ -1,8 +1,9 @@
 """What a graphical front end (the QGIS plugin) needs from the core, as plain data and functions.
 
 * :data:`RECONSTRUCT_OPTIONS`: every option of :func:`mlsbrn_geo.api.reconstruct` a front end offers,
-  with its parameter name, label, kind, choices and default. The QGIS algorithm and its quick dialog are
-  both built from this one list, so they cannot offer different options.
+  with its parameter name, label, kind, choices and default, built from the options record
+  (:mod:`mlsbrn_geo.options`). The QGIS algorithm and its quick dialog are both built from this one list,
+  so they cannot offer different options.
 * :func:`reconstruct_kwargs`: the front end's values (choice indices, empty = unset) -> ``reconstruct``'s
   keyword arguments.
 * :func:`for_gui`: a core error message without the CLI/API spellings (``--pixel-coords``,
@@ -19,6 +20,8 @@ from __future__ import annotations
 import re
 from dataclasses import dataclass
 from typing import Any, Dict, Mapping, Optional, Tuple
+
+from .options import SPECS, Spec
 
 #: the GeoPackage layers a run writes, in the order a front end adds them (the last is drawn on top):
 #: (layer name, display name)
@@ -82,46 +85,26 @@ class Option:
         return None
 
 
+def _from_spec(spec: Spec) -> Option:
+    """The front-end form of one option of :class:`~mlsbrn_geo.options.ReconstructOptions`."""
+    gui = spec.gui
+    assert gui is not None
+    if gui.kind == "enum":
+        default = [v for _, v in gui.labels].index(spec.default)
+        return Option(gui.name, spec.name, gui.label, "enum", default=default, choices=gui.labels)
+    low, high = gui.widget_range or spec.bounds or (None, None)
+    return Option(
+        gui.name, spec.name, gui.label, gui.kind, default=spec.default, minimum=low, maximum=high,
+        unit=gui.unit, optional=spec.optional and spec.default is None, empty_text=gui.empty_text,
+        integer=spec.kind is int,
+    )  # fmt: skip
+
+
+#: The model (``reconstruct``'s ``model`` argument), then every option of the record that a GUI shows.
 RECONSTRUCT_OPTIONS: Tuple[Option, ...] = (
     Option("MODEL", "model", "Model (ONNX; empty = embedded default model)", "file", optional=True,
            extension="onnx", empty_text="embedded default model"),
-    Option("SCORE_THRESHOLD", "score_threshold", "Score threshold (empty = the model's)", "number",
-           optional=True, minimum=0.0, maximum=1.0, empty_text="the model's"),
-    Option("REGULARISE", "regularise", "Footprint regularisation", "enum", default=0, choices=(
-        ("Right angles", "right_angles"),
-        ("Right angles and diagonals", "right_angles_diagonals"),
-        ("Any angle", "any_angle"),
-        ("None (mask outline, simplified)", "none"),
-    )),
-    Option("TOLERANCE", "tolerance_m", "Regularisation tolerance (m)", "number", default=1.0, minimum=0.0,
-           maximum=50.0, unit="m"),
-    Option("MIN_AREA", "min_area_m2", "Minimum footprint area (m²)", "number", default=10.0, minimum=0.0,
-           maximum=1e6, unit="m²"),
-    Option("FOOTPRINT_SOURCE", "footprint_source", "Footprint source", "enum", default=0, choices=(
-        ("The model's choice", None),
-        ("Footprint head (ROFE)", "rofe"),
-        ("Roof shifted back by its offset", "roof_offset"),
-        ("Roof shifted back by the offset its height implies (needs view angles)", "roof_height"),
-    )),
-    Option("ANGLE_MODE", "angle_mode", "View angles", "enum", default=0, choices=(
-        ("Auto (image metadata if present, else predicted)", "auto"),
-        ("Predicted from the image", "predicted"),
-        ("Image metadata / overrides", "metadata"),
-    )),
-    Option("TTA", "tta", "Test-time augmentation", "enum", default=0, choices=(
-        ("The model's choice", None),
-        ("Off: 1 run per tile (fastest)", 1),
-        ("2 copies: the tile and its half turn", 2),
-        ("4 copies: + both mirrors", 4),
-        ("8 copies: every mirror and quarter turn", 8),
-    )),
-    Option("OFF_NADIR", "off_nadir_deg", "Off-nadir angle override (degrees from vertical)", "number",
-           optional=True, minimum=0.0, maximum=89.0, unit="°", empty_text="from the image"),
-    Option("SENSOR_AZIMUTH", "sensor_azimuth_deg", "Sensor azimuth override (degrees clockwise from north)",
-           "number", optional=True, minimum=0.0, maximum=360.0, unit="°", empty_text="from the image"),
-    Option("DEM", "dem", "Terrain model (DEM)", "raster", optional=True, empty_text="none"),
-    Option("MAX_TILES", "max_tiles", "Most tiles a run may plan (a safety limit)", "number", default=5000,
-           minimum=1, maximum=10_000_000, integer=True),
+    *(_from_spec(spec) for spec in SPECS if spec.gui is not None),
 )  # fmt: skip
 
 OPTIONS_BY_NAME: Dict[str, Option] = {o.name: o for o in RECONSTRUCT_OPTIONS}

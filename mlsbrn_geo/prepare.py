@@ -60,7 +60,7 @@ from . import view as view_geometry
 from .errors import InputError, OutputError
 from .progress import CancelToken, ProgressCallback, check, report
 from .raster import RasterSource, sidecar_path
-from .tiling import TileJob, plan_tiles, required_overlap
+from .tiling import TileJob, TilePlan, plan_tiles, required_overlap
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -579,6 +579,204 @@ def _write_tile(path: Path, rgb: np.ndarray, crs: Any, transform: Affine) -> Non
         dst.colorinterp = [ColorInterp.red, ColorInterp.green, ColorInterp.blue]
 
 
+def _check_prepare_values(
+    height_field: Optional[str], levels_field: Optional[str], storey_m: float, val_fraction: float
+) -> None:
+    if height_field is not None and levels_field is not None:
+        raise InputError("give either a height field or a levels field, not both")
+    if not (isinstance(storey_m, (int, float)) and math.isfinite(storey_m) and 0 < storey_m <= 20):
+        raise InputError(f"storey height {storey_m} m: give a number in (0, 20]")
+    if not (math.isfinite(val_fraction) and 0 <= val_fraction <= 0.5):
+        raise InputError(f"validation fraction {val_fraction}: give a number in [0, 0.5]")
+
+
+def _tiling(
+    model: Optional[PathLike], tile_size: Optional[int], gsd_m: Optional[float], overlap_px: Optional[int]
+) -> Tuple[int, float, int, str]:
+    """Tile size (px), GSD (m), overlap (model px) and where they come from (the model or the options)."""
+    if tile_size is None or gsd_m is None or overlap_px is None:
+        m_tile, m_gsd, m_max, model_label = _model_defaults(model)
+    else:
+        m_tile, m_gsd, m_max, model_label = tile_size, gsd_m, overlap_px, "options"
+    tile = int(tile_size or m_tile)
+    gsd = float(gsd_m or m_gsd)
+    if tile < 32 or tile % 32:
+        raise InputError(f"tile size {tile}: give a multiple of 32 (e.g. 256)")
+    if not (math.isfinite(gsd) and 0 < gsd < 100):
+        raise InputError(f"GSD {gsd} m: give a positive number of metres per pixel")
+    return tile, gsd, required_overlap(m_max, tile, overlap_px), model_label
+
+
+def _heights(
+    gdf: Any, label: str, height_field: Optional[str], levels_field: Optional[str], storey_m: float
+) -> Tuple[Optional[np.ndarray], Optional[str], List[str]]:
+    """Heights in metres per feature (NaN: none; ``None`` without a field), their source, warnings."""
+    heights = None
+    height_source = None
+    if height_field is not None:
+        heights = numeric_field(gdf, height_field, label, "height field")
+        height_source = f"field {height_field} (m)"
+    elif levels_field is not None:
+        heights = numeric_field(gdf, levels_field, label, "levels field") * float(storey_m)
+        height_source = f"field {levels_field} x {storey_m:g} m"
+    warnings: List[str] = []
+    if heights is not None:
+        heights = np.where(heights > 0, heights, np.nan)
+        missing = int(np.isnan(heights).sum())
+        if missing:
+            warnings.append(
+                f"{missing} of {len(heights)} features have no usable {height_field or levels_field} "
+                "(missing, not a number or not positive): no height"
+            )
+    return heights, height_source, warnings
+
+
+def _building_records(
+    gdf: Any, label: str, heights: Optional[np.ndarray], src: RasterSource, image: PathLike
+) -> Tuple[Any, List[BuildingRecord], int]:
+    """The cleaned geometries, one record per footprint part inside the image (source pixels), and the
+    number of footprints outside it; :class:`InputError` when none overlaps the image."""
+    clean = clean_geometries(list(gdf.geometry))
+    try:
+        gdf_img = gdf.set_geometry(clean.geoms, crs=gdf.crs).to_crs(src.crs)
+    except Exception as exc:
+        raise InputError(f"{label} cannot be reprojected to the image CRS ({str(exc)[:120]})") from None
+    px = _map_to_pixel([g if g is not None else Polygon() for g in gdf_img.geometry], src.transform)
+    frame = box(0, 0, src.width, src.height)
+    records: List[BuildingRecord] = []
+    outside = 0
+    for i, g in enumerate(px):
+        if g is None or g.is_empty or clean.geoms[i] is None:
+            continue
+        if not g.intersects(frame):
+            outside += 1
+            continue
+        for part in _parts(g):  # each part of a multi-polygon is a building of its own
+            h = float(heights[i]) if heights is not None and np.isfinite(heights[i]) else None
+            records.append(BuildingRecord(fid=i, footprint=part, height_m=h))
+    if not records:
+        b = gdf_img.total_bounds if len(gdf_img) else None
+        bounds = src.ds.bounds
+        raise InputError(
+            f"no footprint of {label} overlaps {image} (layer bounds in the image CRS "
+            f"{_fmt_bounds(b)}, image bounds {_fmt_bounds(bounds)}); check that both cover the same area"
+        )
+    return clean, records, outside
+
+
+def _tiles_with_buildings(
+    src: RasterSource, records: List[BuildingRecord], tile: int, overlap: int, gsd: float
+) -> Tuple[TilePlan, List[TileJob], Dict[int, List[int]]]:
+    """The tile plan at ``gsd`` and the tiles that hold a building, with the records each holds."""
+    scale = (gsd / src.gsd_xy_m[0], gsd / src.gsd_xy_m[1])
+    if max(scale) > 64 or min(scale) < 1 / 64:
+        raise InputError(
+            f"the image GSD ({src.gsd_m:.3g} m) and the model GSD ({gsd:g} m) differ by more than 64x; "
+            "check the image's georeference"
+        )
+    plan = plan_tiles(src.width, src.height, tile, overlap, scale)
+    tree = shapely.STRtree([r.footprint for r in records])
+    jobs: List[TileJob] = []
+    members: Dict[int, List[int]] = {}
+    for job in plan:
+        x0, y0, w, h = job.window
+        hits = tree.query(box(x0, y0, x0 + w, y0 + h), predicate="intersects")
+        if len(hits):
+            members[len(jobs)] = sorted(int(k) for k in hits)
+            jobs.append(job)
+    return plan, jobs, members
+
+
+@dataclass
+class _Buildings:
+    """The footprint layer read against the image: its records and what was counted on the way."""
+
+    label: str
+    features: int
+    clean: Any
+    records: List[BuildingRecord]
+    outside: int
+    view: Any
+    height_source: Optional[str]
+    warnings: List[str]
+    roofs_matched: int = 0
+    roofs_unmatched: int = 0
+
+
+def _read_buildings(
+    src: RasterSource,
+    image: PathLike,
+    footprints: PathLike,
+    layer: Optional[str],
+    height_spec: Tuple[Optional[str], Optional[str], float],
+    roof_spec: Tuple[Optional[PathLike], Optional[str]],
+    use_view: bool,
+) -> _Buildings:
+    """Footprints (source pixels) with heights (``height_spec``: height field, levels field, storey
+    metres) and offsets from the roof layer (``roof_spec``: file, layer) or the image's view."""
+    gdf, label = read_layer(footprints, layer)
+    heights, height_source, warnings = _heights(gdf, label, *height_spec)
+    clean, records, outside = _building_records(gdf, label, heights, src, image)
+    view = src.view_metadata()
+    found = _Buildings(label, len(gdf), clean, records, outside, view, height_source, warnings)
+    roofs, roofs_layer = roof_spec
+    if roofs is not None:
+        found.roofs_matched, found.roofs_unmatched = _match_roofs(
+            records, roofs, roofs_layer, src, view.off_nadir_deg
+        )
+    if use_view and view.complete:
+        _offsets_from_view(records, src, view)
+    elif heights is not None and not view.complete:
+        warnings.append(
+            "the image has no view angles (IMAGE.view.json, tags, IMD or DIMAP): buildings with heights "
+            "are X^H, not X^OH"
+        )
+    return found
+
+
+def _report(
+    out: Path, image: PathLike, found: _Buildings, tiling: Dict[str, Any], rep: Dict[str, Any], dropped: int
+) -> PrepareReport:
+    """The report of a written dataset (``tiling``: tile_size, gsd_m, overlap_px, tiles_planned)."""
+    records = found.records
+    return PrepareReport(
+        out=str(out),
+        image=str(image),
+        footprints=found.label,
+        **tiling,
+        tiles_written=rep["written"],
+        train_tiles=rep["train"],
+        val_tiles=rep["val"],
+        tiles_dropped_overlap_val=dropped,
+        features=found.features,
+        buildings=len(records),
+        annotations=rep["annotations"],
+        truncated=rep["truncated"],
+        repaired=found.clean.repaired,
+        skipped_invalid=found.clean.invalid,
+        skipped_not_polygon=found.clean.not_polygon,
+        outside_image=found.outside,
+        roofs_matched=found.roofs_matched,
+        roofs_unmatched=found.roofs_unmatched,
+        building_levels={k: sum(r.level == k for r in records) for k in LEVELS},
+        tile_levels=rep["tile_levels"],
+        view=asdict(found.view) if found.view.complete else None,
+        height_source=found.height_source,
+        warnings=found.warnings,
+    )
+
+
+def _checked_split(jobs: List[TileJob], val_fraction: float, src: RasterSource, tile: int) -> Tuple[set, set]:
+    """:func:`_val_split`, with an error when a validation share leaves one side empty."""
+    train_ids, val_ids = _val_split(jobs, val_fraction, src.width, src.height)
+    if val_fraction > 0 and (not train_ids or not val_ids):
+        raise InputError(
+            f"the footprints cover {len(jobs)} tile(s) of {tile} px, too few for a validation strip and "
+            "training tiles beside it; pass --val-fraction 0, a smaller --tile-size, or a larger area"
+        )
+    return train_ids, val_ids
+
+
 def prepare_dataset(
     image: PathLike,
     footprints: PathLike,
@@ -621,150 +819,37 @@ def prepare_dataset(
 
     Returns a :class:`PrepareReport`. Nothing is left in ``out_dir`` unless the whole dataset is written.
     """
-    if height_field is not None and levels_field is not None:
-        raise InputError("give either a height field or a levels field, not both")
-    if not (isinstance(storey_m, (int, float)) and math.isfinite(storey_m) and 0 < storey_m <= 20):
-        raise InputError(f"storey height {storey_m} m: give a number in (0, 20]")
-    if not (math.isfinite(val_fraction) and 0 <= val_fraction <= 0.5):
-        raise InputError(f"validation fraction {val_fraction}: give a number in [0, 0.5]")
+    _check_prepare_values(height_field, levels_field, storey_m, val_fraction)
     out = check_dataset_folder(out_dir, overwrite, [image, sidecar_path(image), footprints, roofs, model])
-    if tile_size is None or gsd_m is None or overlap_px is None:
-        m_tile, m_gsd, m_max, model_label = _model_defaults(model)
-    else:
-        m_tile, m_gsd, m_max, model_label = tile_size, gsd_m, overlap_px, "options"
-    tile = int(tile_size or m_tile)
-    gsd = float(gsd_m or m_gsd)
-    if tile < 32 or tile % 32:
-        raise InputError(f"tile size {tile}: give a multiple of 32 (e.g. 256)")
-    if not (math.isfinite(gsd) and 0 < gsd < 100):
-        raise InputError(f"GSD {gsd} m: give a positive number of metres per pixel")
-    overlap = required_overlap(m_max, tile, overlap_px)
+    tile, gsd, overlap, model_label = _tiling(model, tile_size, gsd_m, overlap_px)
 
     with RasterSource(image, bands=bands) as src:
         if src.crs is None:  # pragma: no cover - RasterSource refuses it already
             raise InputError(f"{image} has no CRS / georeference; georeference it first")
-        gdf, label = read_layer(footprints, layer)
-        heights = None
-        height_source = None
-        if height_field is not None:
-            heights = numeric_field(gdf, height_field, label, "height field")
-            height_source = f"field {height_field} (m)"
-        elif levels_field is not None:
-            heights = numeric_field(gdf, levels_field, label, "levels field") * float(storey_m)
-            height_source = f"field {levels_field} x {storey_m:g} m"
-        warnings: List[str] = []
-        if heights is not None:
-            heights = np.where(heights > 0, heights, np.nan)
-            missing = int(np.isnan(heights).sum())
-            if missing:
-                warnings.append(
-                    f"{missing} of {len(heights)} features have no usable {height_field or levels_field} "
-                    "(missing, not a number or not positive): no height"
-                )
-        clean = clean_geometries(list(gdf.geometry))
-        try:
-            gdf_img = gdf.set_geometry(clean.geoms, crs=gdf.crs).to_crs(src.crs)
-        except Exception as exc:
-            raise InputError(f"{label} cannot be reprojected to the image CRS ({str(exc)[:120]})") from None
-        px = _map_to_pixel([g if g is not None else Polygon() for g in gdf_img.geometry], src.transform)
-        frame = box(0, 0, src.width, src.height)
-        records: List[BuildingRecord] = []
-        outside = 0
-        for i, g in enumerate(px):
-            if g is None or g.is_empty or clean.geoms[i] is None:
-                continue
-            if not g.intersects(frame):
-                outside += 1
-                continue
-            for part in _parts(g):  # each part of a multi-polygon is a building of its own
-                h = float(heights[i]) if heights is not None and np.isfinite(heights[i]) else None
-                records.append(BuildingRecord(fid=i, footprint=part, height_m=h))
-        if not records:
-            b = gdf_img.total_bounds if len(gdf_img) else None
-            bounds = src.ds.bounds
-            raise InputError(
-                f"no footprint of {label} overlaps {image} (layer bounds in the image CRS "
-                f"{_fmt_bounds(b)}, image bounds {_fmt_bounds(bounds)}); check that both cover the same area"
-            )
-        view = src.view_metadata()
-        view_info: Optional[Dict[str, Any]] = None
-        off_nadir = view.off_nadir_deg
-        if view.complete:
-            view_info = asdict(view)
-        roofs_matched = roofs_unmatched = 0
-        if roofs is not None:
-            roofs_matched, roofs_unmatched = _match_roofs(records, roofs, roofs_layer, src, off_nadir)
-        if use_view and view.complete:
-            _offsets_from_view(records, src, view)
-        elif heights is not None and not view.complete:
-            warnings.append(
-                "the image has no view angles (IMAGE.view.json, tags, IMD or DIMAP): buildings with heights "
-                "are X^H, not X^OH"
-            )
-
-        scale = (gsd / src.gsd_xy_m[0], gsd / src.gsd_xy_m[1])
-        if max(scale) > 64 or min(scale) < 1 / 64:
-            raise InputError(
-                f"the image GSD ({src.gsd_m:.3g} m) and the model GSD ({gsd:g} m) differ by more than 64x; "
-                "check the image's georeference"
-            )
-        plan = plan_tiles(src.width, src.height, tile, overlap, scale)
-        tree = shapely.STRtree([r.footprint for r in records])
-        jobs: List[TileJob] = []
-        members: Dict[int, List[int]] = {}
-        for job in plan:
-            x0, y0, w, h = job.window
-            hits = tree.query(box(x0, y0, x0 + w, y0 + h), predicate="intersects")
-            if len(hits):
-                members[len(jobs)] = sorted(int(k) for k in hits)
-                jobs.append(job)
-        train_ids, val_ids = _val_split(jobs, val_fraction, src.width, src.height)
-        if val_fraction > 0 and (not train_ids or not val_ids):
-            raise InputError(
-                f"the footprints cover {len(jobs)} tile(s) of {tile} px, too few for a validation strip and "
-                "training tiles beside it; pass --val-fraction 0, a smaller --tile-size, or a larger area"
-            )
+        found = _read_buildings(
+            src,
+            image,
+            footprints,
+            layer,
+            (height_field, levels_field, storey_m),
+            (roofs, roofs_layer),
+            use_view,
+        )
+        plan, jobs, members = _tiles_with_buildings(src, found.records, tile, overlap, gsd)
+        train_ids, val_ids = _checked_split(jobs, val_fraction, src, tile)
         clean_stale_folders(out.resolve().parent)
         tmp = _temp_folder(out)
         tmp.mkdir()
         try:
-            rep = _write(tmp, src, jobs, members, records, train_ids, val_ids, tile, view, progress, cancel)
-            check(cancel)
-            building_levels = {k: sum(r.level == k for r in records) for k in LEVELS}
-            result = PrepareReport(
-                out=str(out),
-                image=str(image),
-                footprints=label,
-                tile_size=tile,
-                gsd_m=gsd,
-                overlap_px=overlap,
-                tiles_planned=len(plan),
-                tiles_written=rep["written"],
-                train_tiles=rep["train"],
-                val_tiles=rep["val"],
-                tiles_dropped_overlap_val=len(jobs) - len(train_ids) - len(val_ids),
-                features=len(gdf),
-                buildings=len(records),
-                annotations=rep["annotations"],
-                truncated=rep["truncated"],
-                repaired=clean.repaired,
-                skipped_invalid=clean.invalid,
-                skipped_not_polygon=clean.not_polygon,
-                outside_image=outside,
-                roofs_matched=roofs_matched,
-                roofs_unmatched=roofs_unmatched,
-                building_levels=building_levels,
-                tile_levels=rep["tile_levels"],
-                view=view_info,
-                height_source=height_source,
-                warnings=warnings,
+            rep = _write(
+                tmp, src, jobs, members, found.records, train_ids, val_ids, tile, found.view, progress, cancel
             )
-            doc = {
-                "generator": f"mlsbrn-geo {__version__} prepare",
-                "tiling_from": model_label,
-                **asdict(result),
-            }
-            (tmp / "dataset.json").write_text(json.dumps(doc, indent=2))
+            check(cancel)
+            tiling = {"tile_size": tile, "gsd_m": gsd, "overlap_px": overlap, "tiles_planned": len(plan)}
+            dropped = len(jobs) - len(train_ids) - len(val_ids)
+            result = _report(out, image, found, tiling, rep, dropped)
+            doc = {"generator": f"mlsbrn-geo {__version__} prepare", "tiling_from": model_label}
+            (tmp / "dataset.json").write_text(json.dumps({**doc, **asdict(result)}, indent=2))
             _place_folder(tmp, out)
         except BaseException:
             shutil.rmtree(tmp, ignore_errors=True)
@@ -857,6 +942,40 @@ def _tile_view(view, src: RasterSource, job: TileJob) -> Dict[str, float]:
     return {"off_nadir_deg": round(float(view.off_nadir_deg), 6), "offset_angle_deg": round(phi_tile, 6)}
 
 
+def _empty_coco() -> Dict[str, Dict[str, Any]]:
+    """The train and val COCO documents before any tile."""
+    return {
+        s: {
+            "info": {"description": f"mlsbrn prepare: {s} tiles", "generator": f"mlsbrn-geo {__version__}"},
+            "categories": [{"id": 1, "name": "building", "supercategory": "building"}],
+            "images": [],
+            "annotations": [],
+        }
+        for s in ("train", "val")
+    }
+
+
+def _image_record(
+    image_id: int, name: str, src: RasterSource, job: TileJob, tile: int, tt: Any, level: str, split: str
+) -> Dict[str, Any]:
+    """The COCO image entry of one written tile (``tt``: the tile's geotransform)."""
+    out_h, out_w = job.out_shape
+    return {
+        "id": image_id,
+        "file_name": f"images/{name}",
+        "width": tile,
+        "height": tile,
+        # metres per tile pixel: the source's metric pixel size times the resampling
+        "gsd_m": round(float(np.sqrt(src.gsd_xy_m[0] * job.scale[0] * src.gsd_xy_m[1] * job.scale[1])), 6),
+        "window": list(job.window),
+        "valid_shape": [out_h, out_w],
+        "crs": src.crs.to_string(),
+        "transform": [float(v) for v in tuple(tt)[:6]],
+        "supervision_level": level,
+        "split": split,
+    }
+
+
 def _write(
     tmp: Path,
     src: RasterSource,
@@ -872,15 +991,7 @@ def _write(
 ) -> Dict[str, Any]:
     img_dir = tmp / "images"
     img_dir.mkdir()
-    coco: Dict[str, Dict[str, Any]] = {
-        s: {
-            "info": {"description": f"mlsbrn prepare: {s} tiles", "generator": f"mlsbrn-geo {__version__}"},
-            "categories": [{"id": 1, "name": "building", "supercategory": "building"}],
-            "images": [],
-            "annotations": [],
-        }
-        for s in ("train", "val")
-    }
+    coco = _empty_coco()
     todo = sorted(train_ids | val_ids)
     n_ann = written = truncated = 0
     levels: Dict[str, Dict[str, int]] = {"train": {}, "val": {}}
@@ -911,22 +1022,7 @@ def _write(
         name = f"{image_id:06d}.tif"
         tt = tile_transform(src.transform, job)
         _write_tile(img_dir / name, img, src.crs, tt)
-        rec: Dict[str, Any] = {
-            "id": image_id,
-            "file_name": f"images/{name}",
-            "width": tile,
-            "height": tile,
-            # metres per tile pixel: the source's metric pixel size times the resampling
-            "gsd_m": round(
-                float(np.sqrt(src.gsd_xy_m[0] * job.scale[0] * src.gsd_xy_m[1] * job.scale[1])), 6
-            ),
-            "window": list(job.window),
-            "valid_shape": [out_h, out_w],
-            "crs": src.crs.to_string(),
-            "transform": [float(v) for v in tuple(tt)[:6]],
-            "supervision_level": level,
-            "split": split,
-        }
+        rec = _image_record(image_id, name, src, job, tile, tt, level, split)
         if view is not None and view.complete:
             rec.update(_tile_view(view, src, job))
         coco[split]["images"].append(rec)

@@ -25,7 +25,10 @@ import numpy as np
 import shapely
 from shapely.geometry import LinearRing, Polygon
 
-METHODS = ("right_angles", "right_angles_diagonals", "any_angle", "none")
+from .options import REGULARISE_METHODS
+
+#: The regularisation methods (their one home is :mod:`mlsbrn_geo.options`).
+METHODS = REGULARISE_METHODS
 
 #: Status values written to ``reg_status``.
 STATUS_REGULARISED = "regularised"

@@ -14,7 +14,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+from enum import Enum
+from typing import TYPE_CHECKING, Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import shapely
@@ -22,11 +23,11 @@ from rasterio.windows import Window
 from shapely import wkb
 
 from .model import Predictor, TileDetections, check_detections, model_label
+from .options import FOOTPRINT_SOURCES
 from .vectorize import masks_to_polygons, tile_to_source, translate
 
-#: Where footprints come from: the ROFE mask, the roof moved back by the predicted offset, or by the
-#: offset that the predicted height and the image's view imply (shifted in the api, once the view is known).
-FOOTPRINT_SOURCES = ("rofe", "roof_offset", "roof_height")
+if TYPE_CHECKING:
+    from .raster import RasterSource
 #: Detections whose box comes this close (tile px) to an inner tile edge are dropped (seen cut).
 EDGE_MARGIN_PX = 1.5
 #: Centres within this margin (model px) outside the core are still kept (duplicates are suppressed).
@@ -235,14 +236,22 @@ def plan_tiles(
 # ----------------------------------------------------------------------------------------------------
 
 
+class Space(str, Enum):
+    """The coordinates a tile's polygons are in: ``SOURCE`` pixels (as :func:`run_tile` returns them) or
+    the ``WORK`` CRS with regularised footprints (after :func:`mlsbrn_geo.buildings.finalise_tile`)."""
+
+    SOURCE = "source"
+    WORK = "work"
+
+
 @dataclass
 class TileBuildings:
     """Buildings found by one tile job (serialisable with :meth:`to_dict`).
 
     Attributes:
         footprints, roofs: shapely Polygons, in source pixels as a tile job returns them
-            (``space == "source"``), or in the work CRS with regularised footprints once
-            :func:`mlsbrn_geo.buildings.finalise_tile` has run (``space == "work"``).
+            (``space is Space.SOURCE``), or in the work CRS with regularised footprints once
+            :func:`mlsbrn_geo.buildings.finalise_tile` has made the work-space record (``Space.WORK``).
         scores: ``[N]``; heights: ``[N]`` predicted metres.
         offsets_model: ``[N, 2]`` roof - footprint in model pixels (model GSD, used for heights).
         offsets_src: ``[N, 2]`` the same in source pixels.
@@ -264,7 +273,7 @@ class TileBuildings:
     n_detections: int = 0
     skipped: bool = False
     timings: Dict[str, float] = field(default_factory=dict)
-    space: str = "source"
+    space: Space = Space.SOURCE
     reg_status: List[str] = field(default_factory=list)
     anchors_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
 
@@ -285,7 +294,7 @@ class TileBuildings:
             "n_detections": self.n_detections,
             "skipped": self.skipped,
             "timings": dict(self.timings),
-            "space": self.space,
+            "space": self.space.value,
             "reg_status": list(self.reg_status),
             "anchors_px": self.anchors_px.tolist(),
         }
@@ -305,7 +314,7 @@ class TileBuildings:
             n_detections=int(d["n_detections"]),
             skipped=bool(d["skipped"]),
             timings=dict(d.get("timings", {})),
-            space=str(d.get("space", "source")),
+            space=Space(d.get("space", Space.SOURCE.value)),
             reg_status=[str(v) for v in d.get("reg_status", [])],
             anchors_px=np.asarray(d.get("anchors_px", []), dtype=np.float64).reshape(-1, 2),
         )
@@ -321,7 +330,7 @@ class PostParams:
     max_nodata_fraction: float = 0.5
 
 
-def run_tile(source: Any, model: Predictor, job: TileJob, params: PostParams) -> TileBuildings:
+def run_tile(source: RasterSource, model: Predictor, job: TileJob, params: PostParams) -> TileBuildings:
     """Read a tile, run the model, keep the detections this tile owns, vectorise them (source pixels)."""
     import time
 
@@ -420,70 +429,92 @@ def _vectorise(det: TileDetections, job: TileJob, params: PostParams, res: TileB
 # ----------------------------------------------------------------------------------------------------
 
 
-def merge_tiles(
-    results: Sequence[TileBuildings], iou_threshold: float = 0.3, ios_threshold: float = 0.6
-) -> Dict:
-    """Concatenate tile results and suppress cross-tile duplicates (greedy by score).
+@dataclass
+class MergedBuildings:
+    """The buildings of every tile, cross-tile duplicates removed (:func:`merge_tiles`), in one space.
 
-    A building is a duplicate of a higher-scored kept one when their footprints overlap with IoU above
-    ``iou_threshold`` or when the intersection covers ``ios_threshold`` of the smaller one (ratios: the
-    same in source pixels and in the work CRS). Returns a dict of arrays/lists (footprints, roofs,
-    scores, heights, offsets_model, offsets_src, tile, and reg_status / anchors_px of work-space results).
+    Attributes:
+        footprints, roofs: shapely Polygons (the tiles' space: work CRS in a run).
+        scores, heights: ``[N]``; offsets_model, offsets_src: ``[N, 2]`` roof - footprint in model and
+            source pixels; tile: ``[N]`` the tile each came from.
+        reg_status, anchors_px: (work space) regularisation status and ``[N, 2]`` footprint centroids
+            in source pixels; empty for source-space tiles.
     """
-    parts = [r for r in results if len(r)]
-    spaces = {r.space for r in parts}
-    if len(spaces) > 1:
-        raise ValueError("merge_tiles: tile results in different spaces (source pixels and work CRS)")
-    work = spaces == {"work"}
-    if not parts:
-        z = np.zeros(0)
-        return {
-            "footprints": [],
-            "roofs": [],
-            "scores": z,
-            "heights": z,
-            "offsets_model": np.zeros((0, 2)),
-            "offsets_src": np.zeros((0, 2)),
-            "tile": np.zeros(0, dtype=int),
-            "reg_status": [],
-            "anchors_px": np.zeros((0, 2)),
-        }
-    feet = [g for r in parts for g in r.footprints]
-    scores_a = np.concatenate([r.scores for r in parts])
-    tiles_a = np.concatenate([np.full(len(r), r.index) for r in parts])
-    fa = np.asarray(feet, dtype=object)
-    order = np.argsort(-scores_a, kind="stable")
-    tree = shapely.STRtree(fa)
-    areas = shapely.area(fa)
-    suppressed = np.zeros(len(fa), dtype=bool)
+
+    footprints: List[Any] = field(default_factory=list)
+    roofs: List[Any] = field(default_factory=list)
+    scores: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    heights: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    offsets_model: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    offsets_src: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+    tile: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=int))
+    reg_status: List[str] = field(default_factory=list)
+    anchors_px: np.ndarray = field(default_factory=lambda: np.zeros((0, 2)))
+
+    def __len__(self) -> int:
+        return len(self.footprints)
+
+
+def _suppressed_duplicates(
+    feet: np.ndarray, scores: np.ndarray, tiles: np.ndarray, iou_threshold: float, ios_threshold: float
+) -> np.ndarray:
+    """Indices kept (sorted) by the greedy, score-ordered suppression of cross-tile duplicates."""
+    order = np.argsort(-scores, kind="stable")
+    tree = shapely.STRtree(feet)
+    areas = shapely.area(feet)
+    suppressed = np.zeros(len(feet), dtype=bool)
     keep = []
     for i in order:
         if suppressed[i]:
             continue
         keep.append(i)
-        cand = tree.query(fa[i])
-        cand = cand[(cand != i) & ~suppressed[cand] & (tiles_a[cand] != tiles_a[i])]
+        cand = tree.query(feet[i])
+        cand = cand[(cand != i) & ~suppressed[cand] & (tiles[cand] != tiles[i])]
         if cand.size == 0:
             continue
-        inter = shapely.area(shapely.intersection(fa[i], fa[cand]))
+        inter = shapely.area(shapely.intersection(feet[i], feet[cand]))
         union = areas[i] + areas[cand] - inter
         iou = inter / np.maximum(union, 1e-12)
         ios = inter / np.maximum(np.minimum(areas[i], areas[cand]), 1e-12)
         suppressed[cand[(iou > iou_threshold) | (ios > ios_threshold)]] = True
-    keep_a = np.asarray(sorted(keep), dtype=int)
+    return np.asarray(sorted(keep), dtype=int)
+
+
+def merge_tiles(
+    results: Sequence[TileBuildings], iou_threshold: float = 0.3, ios_threshold: float = 0.6
+) -> MergedBuildings:
+    """Concatenate tile results and suppress cross-tile duplicates (greedy by score).
+
+    A building is a duplicate of a higher-scored kept one when their footprints overlap with IoU above
+    ``iou_threshold`` or when the intersection covers ``ios_threshold`` of the smaller one (ratios: the
+    same in source pixels and in the work CRS).
+    """
+    parts = [r for r in results if len(r)]
+    spaces = {r.space for r in parts}
+    if len(spaces) > 1:
+        raise ValueError("merge_tiles: tile results in different spaces (source pixels and work CRS)")
+    work = spaces == {Space.WORK}
+    if not parts:
+        return MergedBuildings()
+    feet = [g for r in parts for g in r.footprints]
+    scores_a = np.concatenate([r.scores for r in parts])
+    tiles_a = np.concatenate([np.full(len(r), r.index) for r in parts])
+    keep_a = _suppressed_duplicates(
+        np.asarray(feet, dtype=object), scores_a, tiles_a, iou_threshold, ios_threshold
+    )
     roofs = [g for r in parts for g in r.roofs]
     status = [s for r in parts for s in r.reg_status] if work else []
-    return {
-        "footprints": [feet[k] for k in keep_a],
-        "roofs": [roofs[k] for k in keep_a],
-        "scores": scores_a[keep_a],
-        "heights": np.concatenate([r.heights for r in parts])[keep_a],
-        "offsets_model": np.concatenate([r.offsets_model for r in parts])[keep_a],
-        "offsets_src": np.concatenate([r.offsets_src for r in parts])[keep_a],
-        "tile": tiles_a[keep_a],
-        "reg_status": [status[k] for k in keep_a] if work else [],
-        "anchors_px": (np.concatenate([r.anchors_px for r in parts])[keep_a] if work else np.zeros((0, 2))),
-    }
+    return MergedBuildings(
+        footprints=[feet[k] for k in keep_a],
+        roofs=[roofs[k] for k in keep_a],
+        scores=scores_a[keep_a],
+        heights=np.concatenate([r.heights for r in parts])[keep_a],
+        offsets_model=np.concatenate([r.offsets_model for r in parts])[keep_a],
+        offsets_src=np.concatenate([r.offsets_src for r in parts])[keep_a],
+        tile=tiles_a[keep_a],
+        reg_status=[status[k] for k in keep_a] if work else [],
+        anchors_px=(np.concatenate([r.anchors_px for r in parts])[keep_a] if work else np.zeros((0, 2))),
+    )
 
 
 def image_angles(results: Sequence[TileBuildings]) -> Tuple[float, Tuple[float, float]]:

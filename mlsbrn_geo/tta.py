@@ -25,11 +25,10 @@ from typing import Any, Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 
-from .contract import MODEL_TTA_CHOICES, ModelMetadata
+from .contract import ModelMetadata
 from .model import Predictor, TileDetections, check_detections, model_label
+from .options import TTA_CHOICES  # the candidate numbers of copies (re-exported)
 
-#: Candidate numbers of copies.
-TTA_CHOICES: Tuple[int, ...] = MODEL_TTA_CHOICES
 #: Detections of a copy below this score do not take part in the fusion (before the score threshold).
 MIN_SCORE = 0.2
 #: Box IoU at which detections of different copies are taken for the same building.

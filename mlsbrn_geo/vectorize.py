@@ -11,7 +11,7 @@ the stair steps.
 from __future__ import annotations
 
 import math
-from typing import Optional, Sequence, Tuple
+from typing import List, Optional, Sequence, Tuple
 
 import cv2
 import numpy as np
@@ -33,6 +33,18 @@ def mask_to_polygon(
     min_hole_px: float = 4.0,
 ) -> Optional[Polygon]:
     """Largest polygon (with holes) of ``prob >= threshold`` in tile pixels; ``None`` when empty."""
+    traced = _trace(prob, box, threshold, upsample, min_hole_px)
+    if traced is None:
+        return None
+    shell, holes, sx, sy = traced
+    return _rings_to_polygon(shell, holes, sx, sy, min_hole_px)
+
+
+def _trace(
+    prob: np.ndarray, box: Sequence[float], threshold: float, upsample: int, min_hole_px: float
+) -> Optional[Tuple[np.ndarray, List[np.ndarray], float, float]]:
+    """The outline of the largest part of ``prob >= threshold`` and its biggest holes, through the
+    centres of the boundary cells (tile pixels), and the trace cell size ``(sx, sy)``; ``None`` if empty."""
     x1, y1, x2, y2 = (float(v) for v in box)
     bw, bh = x2 - x1, y2 - y1
     if not (bw > 0 and bh > 0) or prob.size == 0:
@@ -78,6 +90,13 @@ def mask_to_polygon(
         child = hier[child][0]
     cands.sort(reverse=True)
     holes = [ring(contours[i]) for _, i in cands[:MAX_HOLES]]
+    return shell, holes, sx, sy
+
+
+def _rings_to_polygon(
+    shell: np.ndarray, holes: List[np.ndarray], sx: float, sy: float, min_hole_px: float
+) -> Optional[Polygon]:
+    """Traced rings (cell centres) -> the polygon they bound, simplified by half a cell; ``None`` if empty."""
     # The traced rings run through the centres of the boundary cells: grow by half a cell (mitred) to the
     # cell edges; one-cell-thin parts trace as lines or points, which the buffer restores as well.
     half = 0.5 * min(sx, sy)
@@ -106,7 +125,7 @@ def mask_to_polygon(
         return None
     holes = [r for r in best.interiors if Polygon(r).area >= min_hole_px]
     poly = Polygon(best.exterior, holes)
-    cell = max(bw / nw, bh / nh)
+    cell = max(sx, sy)
     poly = poly.simplify(0.5 * cell, preserve_topology=True)
     if not poly.is_valid:
         poly = poly.buffer(0)
@@ -202,9 +221,3 @@ def translate(geoms: Sequence, dxdy: np.ndarray) -> np.ndarray:
 
 def _wkt(crs: object) -> str:
     return crs.to_wkt() if hasattr(crs, "to_wkt") else str(crs)
-
-
-def box_of(geoms: Sequence) -> Tuple[np.ndarray, np.ndarray]:
-    """Bounds ``[N, 4]`` of geometries and a validity flag."""
-    b = shapely.bounds(np.asarray(geoms, dtype=object))
-    return b, np.isfinite(b).all(axis=1)

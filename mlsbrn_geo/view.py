@@ -29,6 +29,8 @@ from typing import Sequence, Tuple, Union
 
 import numpy as np
 
+from .options import ANGLE_MODES as _ANGLE_MODES
+
 ArrayLike = Union[float, Sequence[float], np.ndarray]
 
 #: Mean Earth radius, metres (used for the satellite off-nadir -> ground incidence conversion).
@@ -197,9 +199,8 @@ def gsd_from_transform(transform: Sequence[float]) -> float:
     return float(np.sqrt(abs(np.linalg.det(_linear_part(transform)))))
 
 
-#: Where the image angles come from: the model (PBC), the image metadata / overrides, or metadata when
-#: complete and the model otherwise.
-ANGLE_MODES = ("predicted", "metadata", "auto")
+#: Where the image angles come from (their one home is :mod:`mlsbrn_geo.options`).
+ANGLE_MODES = _ANGLE_MODES
 
 
 # --------------------------------------------------------------------------------------------------

@@ -5,7 +5,12 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
-from typing import Any, Dict
+from typing import Any, Dict, Optional
+
+from .. import options
+
+#: The options of ``mlsbrn reconstruct`` that change the plan ``mlsbrn info IMAGE`` shows.
+PLAN_OPTIONS = ("bands", "pixel_coords", "tile_overlap_px", "tta", "max_tiles")
 
 
 def add_parser(subparsers) -> None:
@@ -14,8 +19,7 @@ def add_parser(subparsers) -> None:
     p.add_argument(
         "--model", metavar="M.onnx", help="for an image: plan tiles with this model (default model)"
     )
-    p.add_argument("--bands", metavar="R,G,B", help="for an image: band numbers to use")
-    p.add_argument("--pixel-coords", action="store_true", help="for an image: accept no georeference")
+    options.add_arguments(p, PLAN_OPTIONS)
     p.add_argument("--json", action="store_true", help="print JSON")
     p.set_defaults(func=run)
 
@@ -32,31 +36,31 @@ def describe_model(path: Path) -> Dict[str, Any]:
 
 
 def describe_image(
-    path: Path, model: Any = None, bands: Any = None, pixel_coords: bool = False
+    path: Path,
+    model: Any = None,
+    bands: Any = None,
+    pixel_coords: bool = False,
+    plan_options: Optional[options.ReconstructOptions] = None,
 ) -> Dict[str, Any]:
+    """What the tool sees in an image and the plan a run with ``plan_options`` would follow."""
     from dataclasses import asdict
 
-    from ..api import DEFAULT_MAX_TILES, estimate_work, load_model
+    from ..api import load_model
     from ..errors import InputError
+    from ..pipeline import estimate
     from ..raster import RasterSource
-    from ..tiling import required_overlap
-    from .reconstruct import _bands
 
-    with RasterSource(path, bands=_bands(bands), pixel_coords=pixel_coords) as src:
+    opts = plan_options or options.ReconstructOptions()
+    band_list = options.parse_bands(bands) if isinstance(bands, str) else bands
+    with RasterSource(path, bands=band_list, pixel_coords=pixel_coords) as src:
         out: Dict[str, Any] = {"kind": "image", **asdict(src.info())}
         try:
-            m = load_model(model)
+            meta = load_model(model).metadata
+            ov, work = estimate(src, meta, opts)
         except InputError as exc:
             out["plan"] = f"no plan: {exc}"
             return out
-        meta = m.metadata
-        ov = required_overlap(meta.max_building_px, meta.tile_size)
-        try:
-            work = estimate_work(src, meta, ov, int(meta.tta))
-        except InputError as exc:
-            out["plan"] = f"no plan: {exc}"
-            return out
-        scale = work.scale
+        scale, limit = work.scale, opts.max_tiles
         vm = src.view_metadata()
         out["plan"] = {
             "model": f"{meta.model_name} {meta.model_version}",
@@ -67,22 +71,23 @@ def describe_image(
             "tiles": work.tiles,
             "tta": work.tta,
             "estimate": work.describe(),
-            "max_tiles": DEFAULT_MAX_TILES,
-            "within_limit": work.tiles <= DEFAULT_MAX_TILES,
+            "max_tiles": limit,
+            "within_limit": limit is None or work.tiles <= limit,
             "angles": "metadata (" + vm.source + ")" if vm.complete else "predicted by the model",
         }
-        if work.tiles > DEFAULT_MAX_TILES:
+        if limit is not None and work.tiles > limit:
             out["plan"]["note"] = f"reconstruct stops unless given --max-tiles {work.tiles}"
     return out
 
 
+def _describe_image_of(args: argparse.Namespace) -> Dict[str, Any]:
+    opts = options.from_args(args, PLAN_OPTIONS).validate()
+    return describe_image(args.path, args.model, opts.bands, opts.pixel_coords, opts)
+
+
 def run(args: argparse.Namespace) -> int:
     p = Path(args.path)
-    d = (
-        describe_model(p)
-        if _is_onnx(p)
-        else describe_image(args.path, args.model, args.bands, args.pixel_coords)
-    )
+    d = describe_model(p) if _is_onnx(p) else _describe_image_of(args)
     if args.json:
         print(json.dumps(d, indent=2, default=str))
         return 0

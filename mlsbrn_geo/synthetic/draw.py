@@ -21,11 +21,6 @@ HALF = ONE // 2
 Color = Tuple[float, float, float]
 
 
-def to_fixed(pts: np.ndarray) -> np.ndarray:
-    """Scene px -> global fixed point int32 (pixel centres at multiples of 16; fits scenes up to 2^26 px)."""
-    return np.rint(np.asarray(pts, dtype=np.float64) * ONE - HALF).astype(np.int32)
-
-
 @dataclass
 class BuildingDraw:
     """Everything needed to draw one building, in global fixed point."""
@@ -47,21 +42,6 @@ class BuildingDraw:
         Tuple[Optional[np.ndarray], np.ndarray, np.ndarray, Color]
     ]  # shadow, sides, top, top colour
     clutter_shadow_rgb: np.ndarray
-
-
-_NEXT: dict = {}
-
-
-def _next_index(lengths: List[int]) -> np.ndarray:
-    key = tuple(lengths)
-    idx = _NEXT.get(key)
-    if idx is None:
-        idx = np.arange(sum(lengths)) + 1
-        end = np.cumsum(lengths)
-        idx[end - 1] = end - np.asarray(lengths)
-        if len(_NEXT) < 256:
-            _NEXT[key] = idx
-    return idx
 
 
 _NO_QUADS = np.zeros((0, 4, 2), dtype=np.int32)

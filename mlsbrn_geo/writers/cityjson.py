@@ -155,6 +155,50 @@ def sample_dem(dem: PathLike, points_xy: np.ndarray, crs: Any) -> np.ndarray:
         return out
 
 
+def _building(attrs: Dict[str, Any], boundaries: Any, values: Any) -> Dict[str, Any]:
+    """A CityJSON Building with one LoD1.2 solid (ground, roof and wall surfaces)."""
+    return {
+        "type": "Building",
+        "attributes": attrs,
+        "geometry": [
+            {
+                "type": "Solid",
+                "lod": "1.2",
+                "boundaries": boundaries,
+                "semantics": {
+                    "surfaces": [
+                        {"type": "GroundSurface"},
+                        {"type": "RoofSurface"},
+                        {"type": "WallSurface"},
+                    ],
+                    "values": values,
+                },
+            }
+        ],
+    }
+
+
+def _metadata(
+    crs: Any,
+    vertices: List[List[int]],
+    translate: Tuple[float, float, float],
+    extra: Optional[Dict[str, Any]],
+) -> Dict[str, Any]:
+    """The document's metadata: reference system, extent of the (quantised) vertices, then ``extra``."""
+    meta: Dict[str, Any] = {}
+    url = _epsg_url(crs)
+    if url:
+        meta["referenceSystem"] = url
+    if vertices:
+        v = np.asarray(vertices, dtype=np.int64)
+        lo = v.min(axis=0) * SCALE + np.asarray(translate)
+        hi = v.max(axis=0) * SCALE + np.asarray(translate)
+        meta["geographicalExtent"] = [float(x) for x in list(lo) + list(hi)]
+    if extra:
+        meta.update(extra)
+    return meta
+
+
 def build_cityjson(
     footprints: Sequence[Polygon],
     heights_m: Sequence[float],
@@ -199,41 +243,12 @@ def build_cityjson(
                     attrs[k] = _json_value(v)
         attrs["measuredHeight"] = round(h, 3)
         oid = f"building-{ids[i] if ids is not None else i + 1}"
-        objects[oid] = {
-            "type": "Building",
-            "attributes": attrs,
-            "geometry": [
-                {
-                    "type": "Solid",
-                    "lod": "1.2",
-                    "boundaries": boundaries,
-                    "semantics": {
-                        "surfaces": [
-                            {"type": "GroundSurface"},
-                            {"type": "RoofSurface"},
-                            {"type": "WallSurface"},
-                        ],
-                        "values": values,
-                    },
-                }
-            ],
-        }
-    meta: Dict[str, Any] = {}
-    url = _epsg_url(crs)
-    if url:
-        meta["referenceSystem"] = url
-    if vertices:
-        v = np.asarray(vertices, dtype=np.int64)
-        lo = v.min(axis=0) * SCALE + np.asarray(translate)
-        hi = v.max(axis=0) * SCALE + np.asarray(translate)
-        meta["geographicalExtent"] = [float(x) for x in list(lo) + list(hi)]
-    if metadata:
-        meta.update(metadata)
+        objects[oid] = _building(attrs, boundaries, values)
     return {
         "type": "CityJSON",
         "version": "2.0",
         "transform": {"scale": [SCALE, SCALE, SCALE], "translate": list(translate)},
-        "metadata": meta,
+        "metadata": _metadata(crs, vertices, translate, metadata),
         "CityObjects": objects,
         "vertices": vertices,
     }

@@ -12,6 +12,7 @@ from rasterio.transform import from_origin
 from mlsbrn_geo import frontend
 from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.errors import InputError
+from mlsbrn_geo.options import OPTION_NAMES, ReconstructOptions
 from mlsbrn_geo.raster import RasterSource
 from mlsbrn_geo.regularise import METHODS
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
@@ -19,14 +20,14 @@ from mlsbrn_geo.tta import TTA_CHOICES
 from mlsbrn_geo.view import ANGLE_MODES
 
 
-def test_every_option_is_a_keyword_of_reconstruct_with_its_default():
-    signature = inspect.signature(reconstruct)
-    for option in frontend.RECONSTRUCT_OPTIONS:
-        assert option.kwarg in signature.parameters, option.kwarg
+def test_every_option_is_a_reconstruct_option_with_its_default():
+    assert "model" in inspect.signature(reconstruct).parameters
+    record = ReconstructOptions()
     defaults = frontend.reconstruct_kwargs({})
+    assert defaults.pop("model") is None
+    assert set(defaults) <= set(OPTION_NAMES)
     for kwarg, value in defaults.items():
-        if kwarg != "model":  # the signature's model=None is positional-or-keyword
-            assert signature.parameters[kwarg].default == value, kwarg
+        assert getattr(record, kwarg) == value, kwarg
 
 
 def test_choices_are_exactly_the_core_values():

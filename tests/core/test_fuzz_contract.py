@@ -14,7 +14,7 @@ from hypothesis import HealthCheck, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 from hypothesis.extra import numpy as hnp  # noqa: E402
 
-from mlsbrn_geo.buildings import BuildingOptions, finalise_tile  # noqa: E402
+from mlsbrn_geo.buildings import BuildingOptions, WorkFrame, finalise_tile  # noqa: E402
 from mlsbrn_geo.contract import (  # noqa: E402
     MAX_TILE_SIZE,
     METADATA_KEY,
@@ -165,7 +165,7 @@ def test_fuzzed_detections_through_the_core(small_scene, det, source):
     plan = plan_tiles(64, 64, 64, 16)
     try:
         res = run_tile(small_scene, Fixed(det), plan.jobs[0], PostParams(0.5, 0.5, source))
-        finalise_tile(res, small_scene, 0.5, BuildingOptions())
+        res = finalise_tile(res, WorkFrame.of(small_scene, 0.5), BuildingOptions())
     except MlsbrnError as exc:
         assert isinstance(exc, ModelOutputError) and "fuzz" in str(exc), exc
         return

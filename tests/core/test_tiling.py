@@ -15,6 +15,7 @@ from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.raster import RasterSource
 from mlsbrn_geo.tiling import (
     PostParams,
+    Space,
     TileBuildings,
     TileJob,
     image_angles,
@@ -126,8 +127,8 @@ def test_merge_suppresses_cross_tile_duplicates_only():
     )
     b = _tile(1, [box(0.5, 0, 10, 10.5)], [0.95], [7.0], roofs=[box(0, 0, 10, 10)])
     m = merge_tiles([a, b])
-    assert len(m["footprints"]) == 2
-    assert sorted(m["heights"].tolist()) == [6.0, 7.0]  # the higher-scored duplicate wins
+    assert len(m) == len(m.footprints) == 2
+    assert sorted(m.heights.tolist()) == [6.0, 7.0]  # the higher-scored duplicate wins
 
 
 def test_run_job_from_plain_data_matches_in_process(tmp_path):
@@ -153,7 +154,7 @@ def test_run_job_from_plain_data_matches_in_process(tmp_path):
 
 
 def test_finalise_tile_maps_regularises_and_filters(tmp_path):
-    from mlsbrn_geo.buildings import BuildingOptions, finalise_tile
+    from mlsbrn_geo.buildings import BuildingOptions, WorkFrame, finalise_tile
     from mlsbrn_geo.vectorize import pixel_to_map
 
     truth = write_scene(tmp_path / "a.tif", size=256, n=2)
@@ -161,18 +162,21 @@ def test_finalise_tile_maps_regularises_and_filters(tmp_path):
     speck = box(100, 100, 102, 102)  # 4 px at 0.5 m: 1 m2, below min_area_m2
     r = _tile(3, [ragged, speck], [0.9, 0.8], [5.0, 6.0], offset=1.0)
     with RasterSource(truth.path) as src:
-        finalise_tile(r, src, 0.5, BuildingOptions("right_angles", 1.0, 10.0))
-        assert r.space == "work" and len(r) == 1 and r.heights.tolist() == [5.0]
+        frame = WorkFrame.of(src, 0.5)
+        before = r
+        r = finalise_tile(r, frame, BuildingOptions("right_angles", 1.0, 10.0))
+        assert before.space is Space.SOURCE and len(before) == 2  # a new record: the input is kept
+        assert r.space is Space.WORK and len(r) == 1 and r.heights.tolist() == [5.0]
         assert r.reg_status == ["regularised"]
         expected = pixel_to_map([ragged], src.transform)[0]
         assert r.roofs[0].equals(expected)  # roofs mapped, not regularised
         assert shapely.get_num_coordinates(r.footprints[0]) == 5  # a rectangle
         assert r.footprints[0].intersection(expected).area / expected.area > 0.95
         assert np.allclose(r.anchors_px, [[ragged.centroid.x, ragged.centroid.y]])
-        again = finalise_tile(r, src, 0.5, BuildingOptions("right_angles", 1.0, 10.0))
+        again = finalise_tile(r, frame, BuildingOptions("right_angles", 1.0, 10.0))
         assert again is r and len(r) == 1  # idempotent
     back = TileBuildings.from_dict(json.loads(json.dumps(r.to_dict())))
-    assert back.space == "work" and back.reg_status == r.reg_status
+    assert back.space is Space.WORK and back.reg_status == r.reg_status
     assert np.allclose(back.anchors_px, r.anchors_px)
     src_space = _tile(4, [box(0, 0, 10, 10)], [0.9], [5.0])
     with pytest.raises(ValueError, match="different spaces"):

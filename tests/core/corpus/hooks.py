@@ -20,16 +20,16 @@ def _touch(p: Path) -> None:
 
 def install(hook: str, flags: Path) -> None:
     if hook == "slow_tiles":
-        import mlsbrn_geo.api as api
+        import mlsbrn_geo.pipeline as pipeline
 
-        real = api.run_tile
+        real = pipeline.run_tile
 
         def slow(*a, **k):
             _touch(flags / "ready")
             time.sleep(30)
             return real(*a, **k)
 
-        api.run_tile = slow
+        pipeline.run_tile = slow
     elif hook == "slow_gpkg":
         import mlsbrn_geo.writers.gpkg as gpkg
 
