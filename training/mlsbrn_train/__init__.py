@@ -4,4 +4,6 @@ The core package :mod:`mlsbrn_geo` never imports this one; this one imports the 
 ONNX contract, polygon metrics and synthetic generator.
 """
 
-__version__ = "0.1.0"
+from mlsbrn_geo import __version__  # one version for the project (mlsbrn_geo/__init__.py)
+
+__all__ = ["__version__"]
