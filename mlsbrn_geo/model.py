@@ -17,6 +17,7 @@ import numpy as np
 
 from .contract import INPUT_NAME, OUTPUT_NAMES, ModelContractError, ModelMetadata
 from .errors import InputError
+from .options import PROVIDER_NAMES
 
 PathLike = Union[str, "os.PathLike[str]"]
 
@@ -204,26 +205,46 @@ def available_providers() -> List[str]:
     return list(ort.get_available_providers())
 
 
+def _provider_name(p: str) -> str:
+    """``cuda`` -> ``CUDAExecutionProvider``; full names pass through."""
+    if p.endswith("ExecutionProvider"):
+        return p
+    return PROVIDER_NAMES.get(p.lower(), p) + "ExecutionProvider"
+
+
 def _pick_providers(providers: Optional[Sequence[str]]) -> List[str]:
+    """The onnxruntime providers to ask for, in order, CPU last; :class:`InputError` for one this
+    onnxruntime lacks (CUDA: it is the ``onnxruntime`` package, not ``onnxruntime-gpu``)."""
     avail = available_providers()
     if providers is None:
         return ["CPUExecutionProvider"]
     wanted = []
     for p in providers:
-        name = (
-            p
-            if p.endswith("ExecutionProvider")
-            else {"cpu": "CPU", "cuda": "CUDA", "tensorrt": "Tensorrt"}.get(p.lower(), p)
-            + "ExecutionProvider"
-        )
+        name = _provider_name(p)
         if name not in avail:
+            hint = ""
+            if name in ("CUDAExecutionProvider", "TensorrtExecutionProvider"):
+                hint = (
+                    "; GPU inference needs onnxruntime-gpu (pip uninstall onnxruntime && pip install "
+                    "onnxruntime-gpu) with an NVIDIA driver and CUDA; leave --providers out to run on the CPU"
+                )
             raise InputError(
-                f"execution provider {p!r} is not available here (available: {', '.join(avail)})"
+                f"execution provider {p!r} is not available here (available: {', '.join(avail)}){hint}"
             )
         wanted.append(name)
     if "CPUExecutionProvider" not in wanted:
         wanted.append("CPUExecutionProvider")
     return wanted
+
+
+def _check_started(asked: Optional[Sequence[str]], wanted: List[str], started: List[str]) -> None:
+    """onnxruntime falls back to the CPU, with a warning only, when a GPU provider cannot start: a run
+    that asked for one stops instead, naming it."""
+    if asked is not None and started and started[0] != wanted[0]:
+        raise InputError(
+            f"onnxruntime could not start {wanted[0]} (it runs on {started[0]}): check the NVIDIA driver, "
+            "CUDA and cuDNN versions onnxruntime-gpu needs, or leave --providers out to run on the CPU"
+        )
 
 
 class OnnxModel:
@@ -258,6 +279,7 @@ class OnnxModel:
             raise InputError(
                 f"model {self.path} is not a valid ONNX file ({msg}); re-export it with `mlsbrn-train export`"
             ) from None
+        _check_started(providers, self.providers, list(self.session.get_providers()))
         props = self.session.get_modelmeta().custom_metadata_map
         try:
             self.metadata = ModelMetadata.from_props(props, source=f"model {self.path.name}")
@@ -273,6 +295,11 @@ class OnnxModel:
         missing = [o for o in OUTPUT_NAMES if o not in outs]
         if missing:
             raise InputError(f"model {self.path.name}: graph lacks outputs {missing}; re-export it")
+
+    @property
+    def provider(self) -> str:
+        """The execution provider that runs the model (``CPUExecutionProvider``, ``CUDAExecutionProvider``)."""
+        return str(self.session.get_providers()[0])
 
     def predict(self, image: np.ndarray, job: Any = None) -> TileDetections:
         x = np.ascontiguousarray(image, dtype=np.float32)[None]
@@ -295,4 +322,5 @@ class OnnxModel:
         d = asdict(self.metadata)
         d["path"] = str(self.path)
         d["providers"] = self.providers
+        d["provider"] = self.provider
         return d

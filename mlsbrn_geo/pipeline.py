@@ -355,6 +355,7 @@ def run_record(
         "image_gsd_m": source.gsd_m,
         "bands": list(source.bands),
         "model": getattr(predictor, "path", None) and str(predictor.path),
+        "execution_provider": getattr(predictor, "provider", None),
         "model_name": meta.model_name,
         "model_version": meta.model_version,
         "model_gsd_m": meta.gsd_m,

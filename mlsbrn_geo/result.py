@@ -59,6 +59,16 @@ class ReconstructionResult:
         self.run.setdefault("timings", {})["write_gpkg"] = time.perf_counter() - t0
         return Path(path)
 
+    def to_parquet(self, path: PathLike, overwrite: bool = False) -> Path:
+        """GeoParquet of the ``buildings`` layer (CRS in the file, ``height_m`` and every attribute);
+        needs pyarrow (``pip install pyarrow``)."""
+        from .writers.parquet import write_parquet
+
+        t0 = time.perf_counter()
+        write_parquet(self.buildings, path, overwrite=overwrite)
+        self.run.setdefault("timings", {})["write_parquet"] = time.perf_counter() - t0
+        return Path(path)
+
     def cityjson_document(self, dem: Optional[PathLike] = None) -> Dict[str, Any]:
         from .writers.cityjson import build_cityjson, sample_dem
 

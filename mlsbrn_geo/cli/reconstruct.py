@@ -1,4 +1,4 @@
-"""``mlsbrn reconstruct IMAGE -o OUT.gpkg [--cityjson OUT.city.json] [--model M.onnx] ...``.
+"""``mlsbrn reconstruct IMAGE -o OUT.gpkg|OUT.parquet [--cityjson OUT.city.json] [--model M.onnx] ...``.
 
 The options (flags, choices, defaults, help) come from :mod:`mlsbrn_geo.options`; this module adds the
 inputs and outputs.
@@ -14,6 +14,7 @@ from typing import List, Optional
 from .. import options as reconstruct_options
 from ..io_atomic import OutputTransaction, check_outputs
 from ..progress import TqdmProgress
+from ..writers.parquet import is_parquet, require_pyarrow
 
 
 def _bands(text: Optional[str]) -> Optional[List[int]]:
@@ -26,11 +27,18 @@ def add_parser(subparsers) -> None:
         "reconstruct",
         help="3D buildings (footprints, roofs, heights) from a georeferenced image",
         description="Detect buildings in IMAGE (any GDAL raster) with an mlsbrn ONNX model and write their "
-        "footprints, roofs and heights in the image's map CRS: GeoPackage (-o), CityJSON 2.0 LoD1.2 "
-        "(--cityjson), OBJ (--obj).",
+        "footprints, roofs and heights in the image's map CRS: GeoPackage or GeoParquet (-o), CityJSON 2.0 "
+        "LoD1.2 (--cityjson), OBJ (--obj).",
     )
     p.add_argument("image", metavar="IMAGE", help="input raster (GeoTIFF or any GDAL format)")
-    p.add_argument("-o", "--output", required=True, metavar="OUT.gpkg", help="GeoPackage to write")
+    p.add_argument(
+        "-o",
+        "--output",
+        required=True,
+        metavar="OUT.gpkg",
+        help="GeoPackage to write (layers buildings, roofs and the run record); OUT.parquet: GeoParquet of "
+        "the buildings (needs pyarrow)",
+    )
     p.add_argument("--cityjson", metavar="OUT.city.json", help="also write CityJSON 2.0 LoD1.2 solids")
     p.add_argument("--obj", metavar="OUT.obj", help="also write a Wavefront OBJ of the solids")
     p.add_argument("--model", metavar="M.onnx", help="model (default: the embedded default model)")
@@ -53,12 +61,18 @@ def run(args: argparse.Namespace) -> int:
     outputs = [args.output] + [x for x in (args.cityjson, args.obj) if x]
     inputs = [args.image, sidecar_path(args.image), args.model or DEFAULT_MODEL, args.dem]
     check_outputs(outputs, args.overwrite, inputs)  # fail before any inference
+    parquet = is_parquet(args.output)
+    if parquet:
+        require_pyarrow(args.output)
     opts = reconstruct_options.from_args(args)
     with TqdmProgress("tiles", unit="tile", disable=bool(args.quiet)) as bar:
         res = reconstruct(args.image, args.model, options=opts, progress=bar)
     # all outputs or none: each is written to a temporary, and all are renamed into place at the end
     with OutputTransaction(overwrite=args.overwrite) as tx:
-        res.to_gpkg(args.output, overwrite=args.overwrite, absolute_paths=args.record_absolute_paths)
+        if parquet:
+            res.to_parquet(args.output, overwrite=args.overwrite)
+        else:
+            res.to_gpkg(args.output, overwrite=args.overwrite, absolute_paths=args.record_absolute_paths)
         if args.cityjson:
             res.to_cityjson(args.cityjson, overwrite=args.overwrite)
         if args.obj:
@@ -68,7 +82,7 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"{len(res.buildings)} buildings -> {', '.join(str(w) for w in written)} "
         f"(angles {res.angle_source}: off-nadir {v.off_nadir_deg:.1f} deg, offset angle {v.offset_angle_deg:.1f} deg; "
-        f"{res.run['tiles']} tiles, {res.run['timings']['total']:.1f} s)",
+        f"{res.run['tiles']} tiles, {res.run['timings']['total']:.1f} s on {res.run['execution_provider']})",
         file=sys.stdout,
     )
     return 0
