@@ -1,4 +1,4 @@
-"""Accuracy of a model through the core pipeline on held-out generated scenes.
+"""Accuracy of a model through the core pipeline on held-out generated scenes (:mod:`mlsbrn_geo.heldout`).
 
 Scenes are rendered with seeds never used in training (training tiles use seeds from 1000 on; these start
 at 900000), for every city style and off-nadir angles in 5-40 deg; each is written as a GeoTIFF, run
@@ -16,40 +16,15 @@ from __future__ import annotations
 import argparse
 import json
 import sys
-import tempfile
-import time
 from pathlib import Path
 
-import numpy as np
-from shapely import affinity
-
-from mlsbrn_geo.api import reconstruct
 from mlsbrn_geo.cli.synth import number_or_range
-from mlsbrn_geo.evaluate import ErrorBudget, FootprintEvaluator
-from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene, write_scene
+from mlsbrn_geo.heldout import FIRST_SEED, HeldOutSplit, score_held_out
+from mlsbrn_geo.synthetic import STYLES
 from mlsbrn_geo.synthetic.spec import BANDS, DTYPES
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
 from mlsbrn_geo.tta import TTA_CHOICES
-from mlsbrn_geo.view import ANGLE_MODES, ViewGeometry
-
-FIRST_SEED = 900_000  # the held-out test split; a validation split for choosing settings: --first-seed 800000
-
-
-def _in_pixels(frame, scene):
-    """``frame`` (a GeoDataFrame) in the scene's CRS, and its geometries in the scene's pixel grid."""
-    if frame.crs != scene.crs:
-        frame = frame.to_crs(scene.crs)
-    inv = ~scene.transform
-    to_px = (inv.a, inv.b, inv.d, inv.e, inv.xoff, inv.yoff)
-    return frame, [affinity.affine_transform(g, to_px) for g in frame.geometry]
-
-
-def _predicted_view(res) -> ViewGeometry:
-    """The model's image angles (what the angle metrics measure), even when metadata angles were used."""
-    d = res.run.get("view_predicted")
-    if not d:
-        return ViewGeometry(float("nan"), float("nan"), res.view.gsd_m)
-    return ViewGeometry(d["off_nadir_deg"], d["offset_angle_deg"], d["gsd_m"])
+from mlsbrn_geo.view import ANGLE_MODES
 
 
 def main(argv=None) -> int:
@@ -102,67 +77,28 @@ def main(argv=None) -> int:
     styles = [s for s in args.styles.split(",") if s]
     off = number_or_range(args.off_nadir, "--off-nadir")
     lo, hi = off if isinstance(off, tuple) else (off, off)
-    rng = np.random.default_rng(args.first_seed)
-    overall = FootprintEvaluator(min_area=500 * args.gsd**2)
-    per_style = {s: FootprintEvaluator(min_area=500 * args.gsd**2) for s in styles}
-    budget = {s: ErrorBudget(min_area=500 * args.gsd**2) for s in ["overall", *styles]}
-    t0 = time.perf_counter()
-    used_source = args.footprint_source  # the run record's, once a scene has run
-    used_tta = args.tta
-    with tempfile.TemporaryDirectory() as tmp:
-        for i in range(args.scenes):
-            style = styles[i % len(styles)]
-            spec = SceneSpec(
-                size=args.size,
-                seed=args.first_seed + i,
-                style=style,
-                gsd_m=args.gsd,
-                off_nadir_deg=float(rng.uniform(lo, hi)),
-                bands=args.bands,
-                dtype=args.dtype,
-            )
-            scene = render_scene(spec)
-            folder = Path(tmp) / f"scene{i}"
-            write_scene(scene, folder)
-            res = reconstruct(
-                folder / "image.tif",
-                args.model,
-                regularise=args.regularise,
-                angle_mode=args.angle_mode,
-                footprint_source=args.footprint_source,
-                score_threshold=args.score_threshold,
-                tta=args.tta,
-            )
-            used_source = res.run["parameters"]["footprint_source"]
-            used_tta = res.run["parameters"]["tta"]
-            truth = scene.buildings
-            b, pred_px = _in_pixels(res.buildings, scene)
-            kw = dict(
-                pred_polys=pred_px,
-                pred_scores=b["score"].to_numpy(float),
-                gt_polys=[t.footprint for t in truth],
-                pred_offsets=b[["offset_dx_px", "offset_dy_px"]].to_numpy(float),
-                gt_offsets=[t.offset_px for t in truth],
-                pred_heights=b["height_m"].to_numpy(float),
-                gt_heights=[t.height_m for t in truth],
-                pred_view=_predicted_view(res),
-                gt_view=scene.view,
-            )
-            overall.add_image(**kw)
-            _, roofs_px = _in_pixels(res.roofs, scene)
-            for key in ("overall", style):
-                budget[key].add_image(
-                    roofs_px, pred_px, [t.roof for t in truth], kw["gt_polys"], kw["gt_offsets"]
-                )
-            per_style[style].add_image(**kw)
-            s = per_style[style].summary()
-            pv = kw["pred_view"]
-            print(
-                f"scene {i} {style} off-nadir {spec.off_nadir_deg:.1f}: {len(b)} predicted, {len(truth)} true; "
-                f"offset angle {pv.offset_angle_deg:.0f} deg predicted vs {scene.view.offset_angle_deg:.0f} true; "
-                f"running strict F1 of the style {s['strict']['f1']:.3f}",
-                file=sys.stderr,
-            )
+    split = HeldOutSplit(
+        scenes=args.scenes,
+        size=args.size,
+        gsd_m=args.gsd,
+        styles=tuple(styles),
+        off_nadir_deg=(lo, hi),
+        first_seed=args.first_seed,
+        bands=args.bands,
+        dtype=args.dtype,
+    )
+    scores = score_held_out(
+        args.model,
+        split,
+        log=lambda line: print(line, file=sys.stderr),
+        regularise=args.regularise,
+        angle_mode=args.angle_mode,
+        footprint_source=args.footprint_source,
+        score_threshold=args.score_threshold,
+        tta=args.tta,
+    )
+    used_source = scores.footprint_source or args.footprint_source  # the run record's
+    used_tta = scores.tta or args.tta
     out = {
         "model": args.model or "embedded default",
         "scenes": args.scenes,
@@ -177,11 +113,10 @@ def main(argv=None) -> int:
         "footprint_source": used_source if args.footprint_source else f"{used_source} (the model's)",
         "angle_mode": args.angle_mode,
         "tta": used_tta if args.tta else f"{used_tta} (the model's)",
-        "seconds": round(time.perf_counter() - t0, 1),
-        "overall": overall.summary(),
-        "per_style": {k: v.summary() for k, v in per_style.items()},
-        # recall at IoU 0.5 per true building: roofs, footprints with the true offsets, footprints
-        "error_budget": {k: v.summary() for k, v in budget.items()},
+        "seconds": round(scores.seconds, 1),
+        # overall, per_style; error_budget: recall at IoU 0.5 per true building: roofs, footprints with
+        # the true offsets, footprints
+        **scores.summaries(),
     }
     text = json.dumps(out, indent=2)
     print(text)
