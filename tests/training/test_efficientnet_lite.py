@@ -4,12 +4,13 @@ where they should, checkpoints do not need the package, and the graph exports wi
 import numpy as np
 import pytest
 import torch
+from mlsbrn_train.checkpoints import load_model
 from mlsbrn_train.config import DataConfig, ModelConfig, ScheduleConfig, TrainConfig, config_from_dict
 from mlsbrn_train.export import export_model
 from mlsbrn_train.model import build_model
 from mlsbrn_train.model import efficientnet_lite as lite
 from mlsbrn_train.model.mlsbrn import default_normalisation
-from mlsbrn_train.train import load_model, train
+from mlsbrn_train.train import train
 from test_export import _parity
 from torchvision.ops.misc import FrozenBatchNorm2d
 from train_fixtures import toy_sample
@@ -130,7 +131,7 @@ def test_checkpoint_loads_without_the_package_and_exports_with_parity(tmp_path, 
         raise AssertionError("a checkpoint must not read the packaged weights")
 
     monkeypatch.setattr(lite, "packaged_weights_path", no_package)
-    model = load_model(tmp_path / "last.pt")
+    model = load_model(tmp_path / "last.pt").model
     saved = torch.load(tmp_path / "last.pt", map_location="cpu", weights_only=False)["model"]
     for k, v in model.state_dict().items():
         assert torch.equal(v, saved[k]), k

@@ -1,128 +1,172 @@
-"""Evaluation path: masks -> polygons, protocols on hand-made cases, the 360 deg wrap."""
+"""Evaluation through the core's pipeline: ONNX, checkpoint and benchmarks/accuracy.py agree; dataset
+tiles scored against their annotations (an oracle predictor through the real post-processing)."""
+
+import importlib.util
+import json
+from pathlib import Path
 
 import numpy as np
 import pytest
-from mlsbrn_train.evaluate import (
-    evaluate_samples,
-    footprints_from_outputs,
-    mask_to_polygon,
-    view_from_outputs,
-)
-from shapely.geometry import Polygon
-from train_fixtures import toy_sample
+import torch
+from mlsbrn_train.checkpoints import save_checkpoint
+from mlsbrn_train.config import DataConfig, ModelConfig, ScheduleConfig, TrainConfig
+from mlsbrn_train.evaluate import evaluate_model, sample_truth, score_samples, summary_of
+from mlsbrn_train.export import export_model
+from mlsbrn_train.model import build_model
+from mlsbrn_train.run_setup import make_optimizer
+from train_fixtures import toy_sample, write_bonai
+
+from mlsbrn_geo.contract import ModelMetadata
+from mlsbrn_geo.errors import InputError
+from mlsbrn_geo.model import TileDetections
+
+pytest.importorskip("mlsbrn_geo.synthetic")
+ROOT = Path(__file__).resolve().parents[2]
 
 
-def test_mask_to_polygon_box_frame():
-    m = np.zeros((28, 28), np.float32)
-    m[7:21, :] = 1.0  # middle half (rows) of the box
-    poly = mask_to_polygon(m, (10, 20, 50, 60))
-    target = Polygon([(10, 30), (50, 30), (50, 50), (10, 50)])
-    assert poly.intersection(target).area / poly.union(target).area > 0.93
-    assert mask_to_polygon(np.zeros((28, 28)), (0, 0, 10, 10)) is None
+def _confident_tiny(seed: int = 0):
+    """An untrained tiny network made to answer: every box scores ~1 and its masks cover the box."""
+    torch.manual_seed(seed)
+    cfg = TrainConfig(
+        name="fixture",
+        model=ModelConfig(backbone="tiny", fpn_channels=32, anchor_scale=4.0, detections_per_img=30),
+        data=DataConfig(tile_size=128, gsd_m=0.5),
+        schedule=ScheduleConfig(steps=1, batch_size=1, warmup_iters=1),
+    )
+    model = build_model(cfg.model, gsd_m=0.5).eval()
+    with torch.no_grad():
+        model.roi_heads.box_predictor.cls_score.bias.copy_(torch.tensor([-6.0, 6.0]))
+        for head in (model.roi_heads.roof_head, model.roi_heads.rofe_head):
+            last = [m for m in head.modules() if isinstance(m, torch.nn.Conv2d)][-1]
+            last.bias.fill_(6.0)
+    return model, cfg
 
 
-class FakePredictor:
-    """Returns the truth of each sample, optionally shifted / with buildings dropped or added."""
+@pytest.fixture(scope="module")
+def fixture_model(tmp_path_factory):
+    d = tmp_path_factory.mktemp("fixture")
+    model, cfg = _confident_tiny()
+    opt, sched = make_optimizer(model, cfg)
+    save_checkpoint(d / "last.pt", model, opt, sched, 1, cfg)
+    export_model(model, cfg, d / "m.onnx", step=1)
+    return d
 
-    tile_size = 256
-    gsd_m = 0.6
-    modules = {"roof_mask": True, "offset": True, "rofe": True, "height": True, "pbc": True}
 
-    def __init__(self, samples, shift=0.0, drop=0, extra=0, angle_bias=0.0, offset_bias=0.0):
-        self.samples = {s.name: s for s in samples}
-        self.shift, self.drop, self.extra, self.angle_bias, self.offset_bias = (
-            shift,
-            drop,
-            extra,
-            angle_bias,
-            offset_bias,
+def _accuracy_main():
+    spec = importlib.util.spec_from_file_location("accuracy", ROOT / "benchmarks" / "accuracy.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    return mod.main
+
+
+def _counts(section):
+    return {k: section[k] for k in ("tp", "fp", "fn")}
+
+
+@pytest.mark.slow
+def test_onnx_checkpoint_and_accuracy_benchmark_report_the_same_counts(fixture_model, tmp_path, capsys):
+    kw = dict(n_synthetic=2, seed=900_000, styles=("suburb", "midrise"), off_nadir_deg=(10.0, 30.0))
+    kw.update(score_threshold=0.5, progress=False)
+    onnx = evaluate_model(fixture_model / "m.onnx", **kw)
+    ckpt = evaluate_model(fixture_model / "last.pt", **kw)
+    args = ["--model", str(fixture_model / "m.onnx"), "--scenes", "2", "--size", "128", "--gsd", "0.5"]
+    args += ["--styles", "suburb,midrise", "--off-nadir", "10,30", "--first-seed", "900000"]
+    args += ["--score-threshold", "0.5", "--json", str(tmp_path / "acc.json")]
+    assert _accuracy_main()(args) == 0
+    capsys.readouterr()
+    acc = json.loads((tmp_path / "acc.json").read_text())
+    assert onnx["counts"]["tp"] + onnx["counts"]["fp"] > 0  # the model answers: the counts mean something
+    for proto in ("strict", "reference"):
+        assert _counts(onnx[proto]) == _counts(acc["overall"][proto])
+        # torch and onnxruntime agree to float rounding on this model: the same counts
+        assert _counts(ckpt[proto]) == _counts(onnx[proto])
+    assert onnx["per_style"].keys() == acc["per_style"].keys()
+    assert onnx["error_budget"] == acc["error_budget"]
+    assert onnx["offset_epe_px"] == acc["overall"]["offset_epe_px"]
+
+
+class TruthPredictor:
+    """Answers each dataset tile with its own truth (box-frame masks), through the core's predictor
+    interface; ``drop`` buildings of each tile are left out, ``shift`` px moves the footprints."""
+
+    def __init__(self, samples, drop=0, shift=0.0, tile=128):
+        self.samples, self.drop, self.shift = list(samples), drop, shift
+        self.metadata = ModelMetadata(
+            model_name="truth",
+            model_version="test",
+            tile_size=tile,
+            gsd_m=0.6,
+            mask_size=28,
+            max_building_px=64,
+            score_threshold=0.5,
         )
-        self.order = iter(samples)
+        self.i = -1
 
-    def __call__(self, image):
-        s = next(self.order)
-        bs = s.buildings[self.drop :]
+    def predict(self, image, job=None):
+        self.i += 1
+        s = self.samples[self.i]
         boxes, masks, offs, hts = [], [], [], []
-        polys = [b.footprint + [self.shift, 0] for b in bs]
-        for k in range(self.extra):
-            polys.append(
-                np.array(
-                    [[200, 200 + 30 * k], [240, 200 + 30 * k], [240, 225 + 30 * k], [200, 225 + 30 * k]],
-                    float,
-                )
-            )
-        for j, p in enumerate(polys):
+        for b in s.buildings[self.drop :]:
+            p = np.asarray(b.footprint) + [self.shift, 0.0]
             x1, y1 = p.min(0) - 2
             x2, y2 = p.max(0) + 2
-            boxes.append([x1, y1, x2, y2])
             yy, xx = np.mgrid[0:28, 0:28]
-            px = x1 + (xx + 0.5) * (x2 - x1) / 28
-            py = y1 + (yy + 0.5) * (y2 - y1) / 28
+            px, py = x1 + (xx + 0.5) * (x2 - x1) / 28, y1 + (yy + 0.5) * (y2 - y1) / 28
             inside = (
                 (px >= p[:, 0].min()) & (px <= p[:, 0].max()) & (py >= p[:, 1].min()) & (py <= p[:, 1].max())
             )
-            masks.append(inside.astype(np.float32)[None])
-            b = bs[j] if j < len(bs) else None
-            offs.append((b.offset_px + self.offset_bias) if b is not None else [0, 0])
-            hts.append(b.height_m if b is not None else 10.0)
-        phi = np.radians(s.offset_angle_deg + self.angle_bias)
+            boxes.append([x1, y1, x2, y2])
+            masks.append(inside.astype(np.float32))
+            offs.append(b.offset_px)
+            hts.append(b.height_m)
         n = len(boxes)
-        return {
-            "boxes": np.array(boxes, np.float32).reshape(n, 4),
-            "scores": np.linspace(0.99, 0.9, n).astype(np.float32),
-            "roof_masks": np.array(masks).reshape(n, 1, 28, 28),
-            "footprint_masks": np.array(masks).reshape(n, 1, 28, 28),
-            "offsets": np.array(offs, np.float32).reshape(n, 2),
-            "heights": np.array(hts, np.float32),
-            "off_nadir_tan": np.array([np.tan(np.radians(s.off_nadir_deg))], np.float32),
-            "offset_angle_sincos": np.array([np.sin(phi), np.cos(phi)], np.float32),
-        }
+        m = np.array(masks, np.float32).reshape(n, 28, 28)
+        phi = np.radians(s.offset_angle_deg)
+        return TileDetections(
+            boxes=np.array(boxes, np.float32).reshape(n, 4),
+            scores=np.full(n, 0.9, np.float32),
+            roof_masks=m,
+            footprint_masks=m,
+            offsets=np.array(offs, np.float32).reshape(n, 2),
+            heights=np.array(hts, np.float32),
+            off_nadir_tan=float(np.tan(np.radians(s.off_nadir_deg))),
+            offset_angle_sincos=(float(np.sin(phi)), float(np.cos(phi))),
+        )
 
 
-def _samples(angle=60.0):
-    return [toy_sample(i, size=256, n=4, side=(30, 45), offset_angle_deg=angle) for i in range(3)]
+def _tiles():
+    return [toy_sample(i, size=128, n=4, side=(30, 40)) for i in range(3)]
 
 
-def test_perfect_predictions():
-    s = _samples()
-    r = evaluate_samples(FakePredictor(s), s, score_threshold=0.4)
-    assert r["strict"]["f1"] == pytest.approx(1.0) and r["reference"]["f1"] == pytest.approx(1.0)
-    assert r["offset_epe_px"] == pytest.approx(0.0, abs=1e-4) and r["height_mae_m"] == pytest.approx(
-        0.0, abs=1e-4
-    )
-    assert r["offset_angle_mae_deg"] == pytest.approx(0.0, abs=1e-3)
+def test_dataset_tiles_are_scored_through_the_core():
+    s = _tiles()
+    perfect = summary_of(score_samples(TruthPredictor(s), s, regularise="none"))
+    assert _counts(perfect["strict"]) == {"tp": 12, "fp": 0, "fn": 0}
+    assert perfect["offset_epe_px"] == pytest.approx(0.0, abs=0.05)
+    assert perfect["height_mae_m"] == pytest.approx(0.0, abs=0.05)
+    assert perfect["offset_angle_mae_deg"] == pytest.approx(0.0, abs=0.1)
+    missing = summary_of(score_samples(TruthPredictor(s, drop=1), s, regularise="none"))
+    assert _counts(missing["strict"]) == {"tp": 9, "fp": 0, "fn": 3}
+    shifted = summary_of(score_samples(TruthPredictor(s, shift=30.0), s, regularise="none"))
+    assert shifted["strict"]["tp"] < 6
 
 
-def test_shifted_missing_extra():
-    s = _samples()
-    shifted = evaluate_samples(FakePredictor(s, shift=25.0), s)
-    assert shifted["strict"]["f1"] < 0.5
-    missing = evaluate_samples(FakePredictor(s, drop=1), s)
-    assert missing["strict"]["recall"] == pytest.approx(0.75) and missing["strict"][
-        "precision"
-    ] == pytest.approx(1.0)
-    extra = evaluate_samples(FakePredictor(s, extra=2), s)
-    assert extra["strict"]["precision"] == pytest.approx(12 / 18) and extra["strict"][
-        "recall"
-    ] == pytest.approx(1.0)
-    off = evaluate_samples(FakePredictor(s, offset_bias=np.array([3.0, 4.0])), s)
-    assert off["offset_epe_px"] == pytest.approx(5.0, abs=1e-3)
+def test_truth_of_a_sample_is_clipped_to_the_image():
+    s = toy_sample(0, size=128, n=1)
+    s.buildings[0].footprint = s.buildings[0].footprint + [200.0, 0.0]  # outside the tile
+    t = sample_truth(s)
+    assert t.footprints[0].is_empty and t.view is not None
 
 
-def test_offset_angle_wraps_at_360():
-    s = _samples(angle=359.0)
-    r = evaluate_samples(FakePredictor(s, angle_bias=2.0), s)  # predicted 1 deg
-    assert r["offset_angle_mae_deg"] == pytest.approx(2.0, abs=1e-3)
-    v = view_from_outputs(0.5, (np.sin(np.radians(-1)), np.cos(np.radians(-1))), 0.6)
-    assert v.offset_angle_deg == pytest.approx(359.0)
+def test_evaluate_on_a_coco_file_with_the_checkpoint(fixture_model, tmp_path):
+    ann = write_bonai(tmp_path, [toy_sample(i, size=128) for i in range(2)])
+    r = evaluate_model(fixture_model / "last.pt", data=str(ann), progress=False, score_threshold=0.5)
+    assert r["n_images"] == 2 and r["data"] == str(ann)
+    assert r["counts"]["tp"] + r["counts"]["fp"] > 0 and "per_style" not in r
 
 
-def test_score_threshold_and_roof_fallback():
-    s = _samples()[:1]
-    out = FakePredictor(s)(None)
-    out["scores"][:2] = 0.1
-    polys, scores, offs, hts = footprints_from_outputs(out, 0.4)
-    assert len(polys) == 2 and min(scores) >= 0.4
-    polys_roof, *_ = footprints_from_outputs(out, 0.4, use_rofe=False)
-    dx = polys[0].centroid.x - polys_roof[0].centroid.x
-    assert dx == pytest.approx(float(out["offsets"][2, 0]), abs=0.5)
+def test_inference_options_are_for_checkpoints(fixture_model):
+    with pytest.raises(InputError, match="--inference applies to a checkpoint"):
+        evaluate_model(fixture_model / "m.onnx", inference={"offset_project": True}, progress=False)
+    with pytest.raises(InputError, match="not found"):
+        evaluate_model(fixture_model / "nope.pt", progress=False)

@@ -70,9 +70,9 @@ def trained(tmp_path_factory):
         schedule=ScheduleConfig(steps=3, batch_size=1, warmup_iters=1),
     )
     train(cfg, d, source=lambda i: toy_sample(i, size=128), progress=False, tensorboard=False)
-    from mlsbrn_train.train import load_model
+    from mlsbrn_train.checkpoints import load_model
 
-    model = load_model(d / "last.pt")
+    model = load_model(d / "last.pt").model
     path = d / "m.onnx"
     meta = export_model(model, cfg, path, model_version="test")
     return model, cfg, path, meta
@@ -110,12 +110,13 @@ def test_cpu_small_config_exports_with_parity(tmp_path):
 
 
 def test_evaluate_runs_on_the_onnx_model(trained):
-    from mlsbrn_train.evaluate import OnnxPredictor, evaluate_samples
+    from mlsbrn_train.evaluate import load_predictor, score_samples, summary_of
 
     _model, _cfg, path, _meta = trained
-    pred = OnnxPredictor(path)
-    assert pred.tile_size == 128 and pred.modules["rofe"]
-    summary = evaluate_samples(pred, [toy_sample(5, size=128), toy_sample(6, size=96)], score_threshold=0.4)
+    pred = load_predictor(path)
+    assert pred.metadata.tile_size == 128 and pred.metadata.modules["rofe"]
+    samples = [toy_sample(5, size=128), toy_sample(6, size=96)]
+    summary = summary_of(score_samples(pred, samples, score_threshold=0.4))
     assert summary["n_images"] == 2 and set(summary["strict"]) >= {"f1", "precision", "recall"}
 
 
@@ -248,20 +249,22 @@ def test_export_at_a_larger_tile_than_training(trained, tmp_path):
 
 
 def test_checkpoint_at_a_larger_tile_evaluates_like_its_export(trained, tmp_path):
-    from mlsbrn_train.evaluate import TorchPredictor, evaluate_model
+    from mlsbrn_train.evaluate import evaluate_model
+    from mlsbrn_train.predictor import TorchPredictor
 
     model, cfg, path, _meta = trained
     ckpt = path.parent / "last.pt"
     big = tmp_path / "big.onnx"
     export_model(model, cfg, big, tile_size=256)
-    pred = TorchPredictor(ckpt, tile_size=256)
+    pred = TorchPredictor.from_checkpoint(ckpt, tile_size=256)
     assert (
-        pred.tile_size == 256 and pred.model.roi_heads.detections_per_img == 4 * cfg.model.detections_per_img
+        pred.metadata.tile_size == 256
+        and pred.model.roi_heads.detections_per_img == 4 * cfg.model.detections_per_img
     )
     kw = dict(n_synthetic=2, progress=False, styles=("suburb", "mixed"), off_nadir_deg=(5.0, 40.0))
     a = evaluate_model(ckpt, tile_size=256, **kw)
     b = evaluate_model(big, **kw)
-    assert "off-nadir 5-40 deg" in a["data"] and "suburb,mixed" in a["data"]
+    assert "off-nadir 5-40 deg" in a["data"] and "suburb,mixed" in a["data"] and "256 px" in a["data"]
     for proto in ("strict", "reference"):
         assert {k: a[proto][k] for k in ("tp", "fp", "fn")} == {k: b[proto][k] for k in ("tp", "fp", "fn")}
     assert a["strict"]["tp"] + a["strict"]["fn"] > 0  # the split has buildings

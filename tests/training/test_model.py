@@ -143,7 +143,7 @@ def test_mixed_batch_and_h_pseudo_boxes_use_detached_pbc():
     images, targets = _batch(["OH", "H", "N"])
     _, feats = model._features(images)
     tan, sc = model._image_heads(feats)
-    det = model.detection_targets(targets, tan, sc, (128, 128))
+    det = lv.detection_targets(targets, tan, sc, (128, 128), model.cfg.pseudo_n_enlarge)
     assert not det[1]["boxes"].requires_grad
     v = lv.pseudo_offsets_h(
         targets[1]["heights"].numpy(), 0.6, float(tan[1].detach()), sc[1].detach().numpy()
@@ -271,3 +271,23 @@ def test_rofe_warp_moves_the_roof_back_by_the_offset_and_trains_the_offset():
         g is None or float(g.abs().sum()) == 0.0
         for g in torch.autograd.grad(loss, [enc, logits], allow_unused=True)
     )
+
+
+def test_loss_weights_apply_once_per_term():
+    """Every loss term is its part's unweighted loss times its LossWeights field (the one place weights apply)."""
+    from mlsbrn_train.config import LOSS_TERMS, TERM_WEIGHTS, LossWeights
+
+    assert set(TERM_WEIGHTS) == set(LOSS_TERMS)
+    images, targets = _batch(["OH", "H"])
+
+    def losses(weights):
+        torch.manual_seed(0)
+        model = build_model(ModelConfig(**TINY, offset_field=True, loss_weights=weights)).train()
+        torch.manual_seed(1)
+        return model(images, targets)
+
+    one = losses(LossWeights(**{f: 1.0 for f in set(TERM_WEIGHTS.values())}))
+    default = losses(LossWeights())
+    assert set(one) == set(default) == set(LOSS_TERMS)
+    for term, v in default.items():
+        torch.testing.assert_close(v, LossWeights().weight_of(term) * one[term])

@@ -5,6 +5,7 @@ import math
 
 import pytest
 import torch
+from mlsbrn_train.checkpoints import init_from_checkpoint, load_model
 from mlsbrn_train.cli import main
 from mlsbrn_train.config import (
     DataConfig,
@@ -18,7 +19,8 @@ from mlsbrn_train.config import (
 from mlsbrn_train.data.targets import collate, to_targets
 from mlsbrn_train.model import build_model
 from mlsbrn_train.model import heads as H
-from mlsbrn_train.train import freeze_except, init_from_checkpoint, load_model, make_source, train
+from mlsbrn_train.run_setup import freeze_except, make_source
+from mlsbrn_train.train import train
 from train_fixtures import toy_sample, with_level, write_bonai
 
 from mlsbrn_geo.contract import ModelMetadata
@@ -249,9 +251,9 @@ def test_inference_options_parse_apply_and_reach_the_checkpoint_and_export(tmp_p
     )
     _train_toy(cfg, tmp_path)
     plain = load_model(tmp_path / "last.pt")
-    assert not plain.cfg.offset_project
+    assert not plain.model.cfg.offset_project
     projected = load_model(tmp_path / "last.pt", inference={"offset_project": True})
-    assert projected.cfg.offset_project and projected.cfg_full.model.offset_project
+    assert projected.model.cfg.offset_project and projected.config.model.offset_project
     out = tmp_path / "m.onnx"
     args = ["export", str(tmp_path / "last.pt"), "-o", str(out), "--inference", "offset_project=true"]
     args += ["--inference", "offset_field_gain=1.25"]
@@ -289,10 +291,10 @@ def test_field_levels_feed_the_head_and_are_checked():
     image = torch.rand(1, 3, 128, 128) * 255
     with torch.no_grad():
         il, feats = model._features(image)
-        field = model._field(il, feats)
+        field = model.offset_field(il, feats)
         assert field.shape == (1, 3, 32, 32)
         feats2 = dict(feats, **{"2": feats["2"] + 1.0})  # a coarse level alone changes the field
-        assert not torch.allclose(model._field(il, feats2), field)
+        assert not torch.allclose(model.offset_field(il, feats2), field)
     with pytest.raises(InputError, match="offset_field_levels"):
         config_from_dict({"model": {"offset_field": True, "offset_field_levels": ["0", "pool"]}})
 
@@ -329,6 +331,6 @@ def test_own_field_encoder_skips_the_trunk_in_a_field_stage_and_starts_as_its_co
     with torch.no_grad():
         il, feats = model._features(image)
         want = model.offset_field_head(model.offset_field_encoder(il.tensors)["0"])
-        assert torch.allclose(model._field(il, feats), want)
+        assert torch.allclose(model.offset_field(il, feats), want)
     with pytest.raises(InputError, match="init_alias"):
         config_from_dict({"init_alias": ["offset_field_encoder."]})

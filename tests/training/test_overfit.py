@@ -2,7 +2,8 @@
 
 import pytest
 from mlsbrn_train.config import AugmentConfig, DataConfig, ModelConfig, ScheduleConfig, TrainConfig
-from mlsbrn_train.evaluate import TorchPredictor, evaluate_samples
+from mlsbrn_train.evaluate import score_samples, summary_of
+from mlsbrn_train.predictor import TorchPredictor
 from mlsbrn_train.train import train
 
 pytest.importorskip("mlsbrn_geo.synthetic")
@@ -52,7 +53,9 @@ def one_scene():
 def test_overfit_one_synthetic_image(tmp_path):
     scene = one_scene()
     train(overfit_config(), tmp_path, source=lambda i: scene, progress=False, tensorboard=False)
-    summary = evaluate_samples(TorchPredictor(tmp_path / "last.pt"), [scene], score_threshold=0.5)
+    # through the core's post-processing (tiling, vectorising, regularising), as users get it
+    pred = TorchPredictor.from_checkpoint(tmp_path / "last.pt")
+    summary = summary_of(score_samples(pred, [scene], score_threshold=0.5))
     assert summary["strict"]["tp"] >= 5
     assert summary["strict"]["f1"] > 0.9, summary
     assert summary["offset_epe_px"] < 2.0, summary

@@ -6,6 +6,7 @@ import json
 
 import pytest
 import torch
+from mlsbrn_train.checkpoints import init_from_checkpoint, load_model
 from mlsbrn_train.cli import main
 from mlsbrn_train.config import (
     DataConfig,
@@ -18,7 +19,8 @@ from mlsbrn_train.config import (
     packaged_config,
 )
 from mlsbrn_train.model import build_model
-from mlsbrn_train.train import init_from_checkpoint, load_model, lr_lambda, train
+from mlsbrn_train.run_setup import lr_lambda
+from mlsbrn_train.train import train
 from train_fixtures import toy_sample, with_level, write_bonai
 
 from mlsbrn_geo.errors import InputError
@@ -139,7 +141,7 @@ def test_cli_train_on_coco_split_then_evaluate_and_export(tmp_path, capsys):
     (tmp_path / "cfg.yaml").write_text(json.dumps(cfg))
     out = tmp_path / "run"
     assert main(["train", str(tmp_path / "cfg.yaml"), "--out", str(out), "--quiet"]) == 0
-    assert load_model(out / "last.pt").train_step == 2
+    assert load_model(out / "last.pt").step == 2
     res = tmp_path / "eval.json"
     assert main(["evaluate", str(out / "last.pt"), "--data", str(ann), "--json", str(res), "--quiet"]) == 0
     summary = json.loads(res.read_text())
@@ -189,7 +191,7 @@ def test_non_finite_step_is_skipped(tmp_path):
 
 
 def test_adamw_optimizer_trains_and_bad_name_is_explained(tmp_path):
-    from mlsbrn_train.train import make_optimizer
+    from mlsbrn_train.run_setup import make_optimizer
 
     cfg = _cfg(steps=2, optimizer="adamw", lr=2e-4)
     last = train(cfg, tmp_path, source=_source, progress=False, tensorboard=False)

@@ -25,9 +25,6 @@ T = TypeVar("T")
 BACKBONES = ("efficientnet_lite0", "resnet18", "resnet34", "resnet50", "tiny")
 PRETRAINED_BACKBONES = ("efficientnet_lite0",)
 
-#: Supervision levels, paper section 3.3 (index used in tensors).
-LEVELS = ("OH", "H", "N")
-
 #: Model keys added after checkpoints were first written, with the value those older checkpoints mean:
 #: a stored config without ``pbc_norm`` predates all three PBC changes (it had GroupNorm, tanh and ReLU).
 LEGACY_MODEL_KEYS: Dict[str, Any] = {"pbc_norm": True, "pbc_angle_tanh": True, "pbc_leaky": False}
@@ -45,8 +42,28 @@ class LossWeights:
     off_nadir: float = 1.0  # alpha6
     offset_angle: float = 8.0  # alpha7
     rofe: float = 1.0
-    angle_norm: float = 0.1  # lambda1
+    angle_norm: float = 0.1  # lambda1 (inside the offset-angle loss, not a term weight)
     offset_field: float = 1.0  # the dense offset field (not in the paper)
+
+    def weight_of(self, term: str) -> float:
+        """The weight of loss term ``term`` (a :data:`LOSS_TERMS` name): the one place weights apply."""
+        return float(getattr(self, TERM_WEIGHTS[term]))
+
+
+#: Loss term (``losses.csv`` column) -> the :class:`LossWeights` field that weighs it.
+TERM_WEIGHTS: Dict[str, str] = {
+    "rpn_objectness": "rpn",
+    "rpn_box": "rpn",
+    "box_cls": "box",
+    "box_reg": "box",
+    "roof_mask": "roof_mask",
+    "offset": "offset",
+    "rofe": "rofe",
+    "height": "height",
+    "off_nadir": "off_nadir",
+    "offset_angle": "offset_angle",
+    "offset_field": "offset_field",
+}
 
 
 @dataclass

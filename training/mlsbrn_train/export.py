@@ -281,16 +281,16 @@ def export_onnx(
 ) -> ModelMetadata:
     """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`;
     ``inference`` overrides inference-only model keys, see :data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
-    from .train import load_model
+    from .checkpoints import load_model
 
-    model = load_model(checkpoint, "cpu", inference)
+    loaded = load_model(checkpoint, "cpu", inference)
     return export_model(
-        model,
-        model.cfg_full,
+        loaded.model,
+        loaded.config,
         output,
         overwrite,
         model_version,
-        step=int(model.train_step),  # type: ignore[attr-defined]
+        step=loaded.step,
         fp16_weights=fp16_weights,
         tile_size=tile_size,
         max_building_px=max_building_px,

@@ -5,7 +5,7 @@ checkpoint when one is shipped with this package (:data:`DEFAULT_CHECKPOINT`), a
 is, and an exported ``MODEL.onnx`` is traced back to the checkpoint it was exported from (``MODEL.pt``
 beside it, or the checkpoint its metadata names). The network (the base's own config) trains with the
 dataset's mixed levels (X^OH / X^H / X^N per tile, :mod:`mlsbrn_train.levels`), every loss term on, from
-the base's weights (:func:`mlsbrn_train.train.init_from_checkpoint`), with a fresh short schedule.
+the base's weights (:func:`mlsbrn_train.checkpoints.init_from_checkpoint`), with a fresh short schedule.
 
 Outputs in ``out``: ``last.pt``, ``losses.csv``, ``config.json`` (as :func:`mlsbrn_train.train.train`),
 ``model.onnx`` (the contract metadata's free-form ``training`` section records the base model and the
@@ -200,16 +200,17 @@ def finetune(
         steps: optimiser steps (batches of ``batch_size`` tiles, default the base's).
         lr: SGD learning rate (default 0.002, a tenth of a from-scratch run's).
         export_tile_size: input side of the exported model, px (default: the dataset's tile).
-        evaluate: measure the base and the result on the dataset's ``val.json`` (torch, score >= 0.4).
+        evaluate: measure the base and the result on the dataset's ``val.json`` (the checkpoints through the
+            core's pipeline, :func:`mlsbrn_train.evaluate.evaluate_model`, score >= 0.4).
 
     Returns a :class:`FinetuneResult` (also written to ``out/finetune.json``).
     """
     import torch
 
-    from .config import config_from_dict
+    from .checkpoints import load_model, read_checkpoint
     from .evaluate import evaluate_model
     from .export import export_model
-    from .train import load_model, read_checkpoint, train
+    from .train import train
 
     if int(steps) < 1:
         raise InputError(f"--steps {steps}: give at least 1")
@@ -225,11 +226,11 @@ def finetune(
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(f"{out_dir} is a file; give a folder with --out")
     st = read_checkpoint(ckpt_in, prefix="--from: ")
-    base_cfg = config_from_dict(st["config"], legacy=True)
+    base_cfg = st.train_config()
     base_info = {
         "checkpoint": str(ckpt_in),
         "name": base_cfg.name,
-        "step": int(st["step"]),
+        "step": st.step,
         "spec": str(base),
     }
     cfg = finetune_config(base_cfg, ds, meta, steps, lr=lr, batch_size=batch_size, seed=seed)
@@ -250,7 +251,7 @@ def finetune(
     ckpt_out = out_dir / "last.pt"
     if evaluate and has_val:
         after = on_val(ckpt_out)
-    model = load_model(ckpt_out, "cpu")
+    loaded = load_model(ckpt_out, "cpu")
     ds_info = {
         "path": str(ds),
         "image": meta.get("image"),
@@ -264,7 +265,7 @@ def finetune(
     }
     tmp = out_dir / ".model.finetune.part.onnx"
     export_model(
-        model, model.cfg_full, tmp, overwrite=True, step=int(model.train_step), tile_size=export_tile_size
+        loaded.model, loaded.config, tmp, overwrite=True, step=loaded.step, tile_size=export_tile_size
     )
     try:
         _record_in_metadata(tmp, target, overwrite, base_info, ds_info)

@@ -23,7 +23,7 @@ Pseudo building boxes replace the building box for images without offsets:
 
 from __future__ import annotations
 
-from typing import Dict, Sequence, Tuple
+from typing import Dict, List, Optional, Sequence, Tuple
 
 import numpy as np
 import torch
@@ -109,3 +109,47 @@ def pseudo_boxes_n(footprint_boxes: Tensor, enlarge: Sequence[float], size_hw: T
         [float(enlarge[0]), float(enlarge[1])], dtype=footprint_boxes.dtype, device=footprint_boxes.device
     )
     return clip_boxes(torch.cat([c - wh / 2, c + wh / 2], 1), size_hw)
+
+
+def detection_targets(
+    targets: List[Dict[str, Tensor]],
+    tan_pred: Optional[Tensor],
+    sincos_pred: Optional[Tensor],
+    size_hw: Tuple[int, int],
+    n_enlarge: Sequence[float],
+) -> List[Dict[str, Tensor]]:
+    """Targets with ``boxes`` = building boxes (X^OH) or pseudo building boxes (X^H from the predicted
+    image angles ``tan_pred`` ``[B]`` / ``sincos_pred`` ``[B, 2]``, else the image's known ones; X^N the
+    footprint box enlarged by ``n_enlarge``), and ``labels``; buildings whose box is under 1 px dropped."""
+    out = []
+    for i, t in enumerate(targets):
+        level = int(t["level"])
+        fb = t["footprint_boxes"]
+        if level == LEVEL_INDEX["OH"]:
+            boxes = t["building_boxes"]
+        elif level == LEVEL_INDEX["H"]:
+            if tan_pred is not None and sincos_pred is not None:
+                tan_i = float(tan_pred[i].detach())
+                sc_i = sincos_pred[i].detach().cpu().numpy()
+            elif bool(t["view_valid"]):
+                tan_i = float(t["off_nadir_tan"])
+                sc_i = t["offset_angle_sincos"].cpu().numpy()
+            else:
+                raise ValueError(
+                    "an X^H image needs the PBC heads (model.pbc: true) or known image angles for its "
+                    "pseudo boxes"
+                )
+            v = pseudo_offsets_h(t["heights"].cpu().numpy(), float(t["gsd"]), tan_i, sc_i)
+            boxes = pseudo_boxes_h(fb, torch.as_tensor(v, dtype=fb.dtype, device=fb.device), size_hw)
+        else:
+            boxes = pseudo_boxes_n(fb, n_enlarge, size_hw)
+        keep = ((boxes[:, 2:] - boxes[:, :2]) >= 1.0).all(1)
+        d = dict(t)
+        if not bool(keep.all()):  # degenerate (pseudo) boxes would give infinite regression targets
+            n = boxes.shape[0]
+            d = {k: (v[keep] if v.dim() > 0 and v.shape[0] == n else v) for k, v in t.items()}
+            boxes = boxes[keep]
+        d["boxes"] = boxes
+        d["labels"] = torch.ones((boxes.shape[0],), dtype=torch.int64, device=boxes.device)
+        out.append(d)
+    return out

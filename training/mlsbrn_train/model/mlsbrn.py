@@ -34,6 +34,7 @@ from .. import levels as lv
 from ..config import DETECTION_TERMS, ModelConfig
 from . import heads as H
 from .backbone import build_backbone
+from .offset_field import OffsetField, build_field_modules
 
 
 class GatedRPN(RegionProposalNetwork):
@@ -324,17 +325,13 @@ class MLSBRN(nn.Module):
         else:
             self.angle_head = None
             self.nadir_head = None
-        self.offset_field_head: Optional[nn.Module] = (
-            H.OffsetFieldHead(
-                c * len(cfg.offset_field_levels), cfg.offset_field_channels, cfg.offset_field_dilations
-            )
-            if cfg.offset_field
-            else None
-        )
-        self.offset_field_encoder: Optional[nn.Module] = (
-            build_backbone(*trunk)
-            if cfg.offset_field and cfg.offset_field_encoder
-            else None
+        # the offset field part; its modules are registered here, under the names their weights have in
+        # checkpoints and ONNX files
+        head, encoder = build_field_modules(cfg, c, trunk)
+        self.offset_field_head: Optional[nn.Module] = head
+        self.offset_field_encoder: Optional[nn.Module] = encoder
+        self.offset_field: Optional[OffsetField] = (
+            OffsetField(cfg, head, encoder) if head is not None else None
         )
 
     # ---------------------------------------------------------------------------------------------
@@ -349,23 +346,6 @@ class MLSBRN(nn.Module):
             x = F.pad(x, (0, pw, 0, ph))
         return ImageList(x, [(h, w)] * int(images.shape[0])), (self.backbone(x) if shared else {})
 
-    def _field(self, image_list: ImageList, features: Dict[str, Tensor]) -> Optional[Tensor]:
-        """The dense offset field ``[B, 3, H/4, W/4]`` (heads.OffsetFieldHead), or None without one."""
-        if self.offset_field_head is None:
-            return None
-        if self.offset_field_encoder is not None:
-            features = self.offset_field_encoder(image_list.tensors)
-        return self.offset_field_head(H.fuse_levels(features, self.cfg.offset_field_levels))
-
-    def _needs_field(self, targets: Optional[List[Dict[str, Tensor]]], loss_terms: Sequence[str]) -> bool:
-        """Whether a forward pass needs the offset field: always in inference; in training for its own loss
-        or for the pseudo boxes of X^H images (they lean along the field's image angle). A detector stage
-        with other ``loss_terms`` on X^OH / X^N images skips it (and its encoder)."""
-        if not self.training or not loss_terms or "offset_field" in loss_terms:
-            return True
-        h = lv.LEVEL_INDEX["H"]
-        return self.cfg.offset_field_angle and any(int(t["level"]) == h for t in targets or ())
-
     def _image_heads(
         self, features: Dict[str, Tensor], angle: bool = True
     ) -> Tuple[Optional[Tensor], Optional[Tensor]]:
@@ -375,47 +355,6 @@ class MLSBRN(nn.Module):
             return None, None
         f = features["0"]
         return self.nadir_head(f), (self.angle_head(f) if angle else None)
-
-    def detection_targets(
-        self,
-        targets: List[Dict[str, Tensor]],
-        tan_pred: Optional[Tensor],
-        sincos_pred: Optional[Tensor],
-        size_hw: Tuple[int, int],
-    ) -> List[Dict[str, Tensor]]:
-        """Targets with ``boxes`` = building boxes (X^OH) or pseudo building boxes (X^H, X^N)."""
-        out = []
-        for i, t in enumerate(targets):
-            level = int(t["level"])
-            fb = t["footprint_boxes"]
-            if level == lv.LEVEL_INDEX["OH"]:
-                boxes = t["building_boxes"]
-            elif level == lv.LEVEL_INDEX["H"]:
-                if tan_pred is not None and sincos_pred is not None:
-                    tan_i = float(tan_pred[i].detach())
-                    sc_i = sincos_pred[i].detach().cpu().numpy()
-                elif bool(t["view_valid"]):
-                    tan_i = float(t["off_nadir_tan"])
-                    sc_i = t["offset_angle_sincos"].cpu().numpy()
-                else:
-                    raise ValueError(
-                        "an X^H image needs the PBC heads (model.pbc: true) or known image angles for its "
-                        "pseudo boxes"
-                    )
-                v = lv.pseudo_offsets_h(t["heights"].cpu().numpy(), float(t["gsd"]), tan_i, sc_i)
-                boxes = lv.pseudo_boxes_h(fb, torch.as_tensor(v, dtype=fb.dtype, device=fb.device), size_hw)
-            else:
-                boxes = lv.pseudo_boxes_n(fb, self.cfg.pseudo_n_enlarge, size_hw)
-            keep = ((boxes[:, 2:] - boxes[:, :2]) >= 1.0).all(1)
-            d = dict(t)
-            if not bool(keep.all()):  # degenerate (pseudo) boxes would give infinite regression targets
-                n = boxes.shape[0]
-                d = {k: (v[keep] if v.dim() > 0 and v.shape[0] == n else v) for k, v in t.items()}
-                boxes = boxes[keep]
-            d["boxes"] = boxes
-            d["labels"] = torch.ones((boxes.shape[0],), dtype=torch.int64, device=boxes.device)
-            out.append(d)
-        return out
 
     def forward(
         self,
@@ -431,19 +370,20 @@ class MLSBRN(nn.Module):
             images, not (field_only and self.offset_field_encoder is not None)
         )
         # in inference the field's roof-weighted mean replaces the PBC angle head's output: not run then
-        angle_from_field = (
-            not self.training and self.offset_field_head is not None and self.cfg.offset_field_angle
-        )
+        angle_from_field = not self.training and self.offset_field is not None and self.cfg.offset_field_angle
         tan_pred, sincos_pred = (
             (None, None) if field_only else self._image_heads(features, angle=not angle_from_field)
         )
-        field = self._field(image_list, features) if self._needs_field(targets, loss_terms) else None
+        part = self.offset_field
+        field = (
+            part(image_list, features) if part and part.needed(self.training, targets, loss_terms) else None
+        )
         if self.training:
             if targets is None:
                 raise ValueError("training needs targets")
             return self._losses(image_list, features, targets, tan_pred, sincos_pred, field, loss_terms)
         if angle_from_field:
-            sincos_pred = H.offset_to_sincos(H.field_image_offset(field))
+            sincos_pred = OffsetField.image_sincos(field)
         direction = None
         if self.cfg.offset_project and sincos_pred is not None:
             direction = H.sincos_to_direction(H.OffsetAngleHead.unit(sincos_pred))
@@ -466,23 +406,19 @@ class MLSBRN(nn.Module):
     def _losses(
         self, image_list, features, targets, tan_pred, sincos_pred, field=None, loss_terms: Sequence[str] = ()
     ) -> Dict[str, Tensor]:
+        """The loss terms (only ``loss_terms`` when given), each weighted once here by
+        :meth:`~mlsbrn_train.config.LossWeights.weight_of`; the parts return them unweighted."""
         levels = torch.stack([t["level"].reshape(()) for t in targets]).long()
         gates = lv.gate_table(levels)
         terms = set(loss_terms)
         losses: Dict[str, Tensor] = {}
         if field is not None and (not terms or "offset_field" in terms):
-            hw = (int(field.shape[-2]), int(field.shape[-1]))
-            pairs = [H.field_targets(t["roof_masks"], t["offsets"], hw) for t in targets]
-            ft = torch.stack([a for a, _ in pairs])
-            cells = torch.stack([b for _, b in pairs])
-            losses["offset_field"] = self.cfg.loss_weights.offset_field * H.offset_field_loss(
-                field, ft, cells, gates["offset_field"]
-            )
+            losses["offset_field"] = OffsetField.loss(field, targets, gates["offset_field"])
         if not terms or terms.intersection(DETECTION_TERMS):
             pseudo_sincos = sincos_pred
             if field is not None and self.cfg.offset_field_angle and sincos_pred is not None:
                 # X^H pseudo boxes lean along the image angle the model outputs: the field's
-                pseudo_sincos = H.offset_to_sincos(H.field_image_offset(field)).detach()
+                pseudo_sincos = OffsetField.image_sincos(field).detach()
             losses.update(
                 self._detection_losses(image_list, features, targets, gates, tan_pred, pseudo_sincos)
             )
@@ -492,43 +428,32 @@ class MLSBRN(nn.Module):
             and (not terms or terms & {"off_nadir", "offset_angle"})
         ):
             losses.update(self._pbc_losses(targets, gates, tan_pred, sincos_pred))
-        return {k: v for k, v in losses.items() if not terms or k in terms}
+        w = self.cfg.loss_weights
+        return {k: w.weight_of(k) * v for k, v in losses.items() if not terms or k in terms}
 
     def _pbc_losses(self, targets, gates, tan_pred, sincos_pred) -> Dict[str, Tensor]:
-        w = self.cfg.loss_weights
         tan_t = torch.stack([t["off_nadir_tan"].reshape(()) for t in targets])
         sc_t = torch.stack([t["offset_angle_sincos"] for t in targets])
         valid = torch.stack([t["view_valid"].reshape(()).float() for t in targets])
         return {
-            "off_nadir": w.off_nadir * H.off_nadir_loss(tan_pred, tan_t, gates["off_nadir"] * valid),
-            "offset_angle": w.offset_angle
-            * H.offset_angle_loss(sincos_pred, sc_t, gates["offset_angle"] * valid, w.angle_norm),
+            "off_nadir": H.off_nadir_loss(tan_pred, tan_t, gates["off_nadir"] * valid),
+            "offset_angle": H.offset_angle_loss(
+                sincos_pred, sc_t, gates["offset_angle"] * valid, self.cfg.loss_weights.angle_norm
+            ),
         }
 
     def _detection_losses(
         self, image_list, features, targets, gates, tan_pred, sincos_pred
     ) -> Dict[str, Tensor]:
         size_hw = image_list.image_sizes[0]
-        det_targets = self.detection_targets(targets, tan_pred, sincos_pred, size_hw)
+        det_targets = lv.detection_targets(targets, tan_pred, sincos_pred, size_hw, self.cfg.pseudo_n_enlarge)
         for t, on in zip(det_targets, gates["rpn"]):
             t["rpn_on"] = on
         proposals, rpn_losses = self.rpn(image_list, features, det_targets)
-        w = self.cfg.loss_weights
-        losses = {
-            "rpn_objectness": w.rpn * rpn_losses["loss_objectness"],
-            "rpn_box": w.rpn * rpn_losses["loss_rpn_box_reg"],
-        }
-        roi = self.roi_heads.forward_train(features, proposals, image_list.image_sizes, det_targets, gates)
-        scale = {
-            "box_cls": w.box,
-            "box_reg": w.box,
-            "roof_mask": w.roof_mask,
-            "offset": w.offset,
-            "rofe": w.rofe,
-            "height": w.height,
-        }
-        for k, v in roi.items():
-            losses[k] = scale[k] * v
+        losses = {"rpn_objectness": rpn_losses["loss_objectness"], "rpn_box": rpn_losses["loss_rpn_box_reg"]}
+        losses.update(
+            self.roi_heads.forward_train(features, proposals, image_list.image_sizes, det_targets, gates)
+        )
         return losses
 
 
