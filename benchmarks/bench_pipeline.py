@@ -161,12 +161,12 @@ def _torch_model(kind: str, model_path: Path, checkpoint: str | None, tile: int)
     import torch
 
     if checkpoint:  # a trained checkpoint, with the per-tile limits its export at ``tile`` has
+        from mlsbrn_train.checkpoints import load_model
         from mlsbrn_train.export import scale_limits_to_tile
-        from mlsbrn_train.train import load_model
 
-        model = load_model(checkpoint)
-        scale_limits_to_tile(model, (tile / model.cfg_full.data.tile_size) ** 2)  # type: ignore[attr-defined]
-        return model.eval()
+        loaded = load_model(checkpoint)
+        scale_limits_to_tile(loaded.model, (tile / loaded.config.data.tile_size) ** 2)
+        return loaded.model.eval()
     from mlsbrn_train.config import ModelConfig
     from mlsbrn_train.model import build_model
 

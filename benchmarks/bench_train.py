@@ -34,7 +34,7 @@ def child(name: str, device: str, steps: int, warmup: int, batch: int, tile: int
     from mlsbrn_train.data.targets import collate, to_targets
     from mlsbrn_train.model import build_model
     from mlsbrn_train.model.mlsbrn import count_parameters
-    from mlsbrn_train.train import make_optimizer
+    from mlsbrn_train.run_setup import make_optimizer
 
     cfg = load_config(packaged_config(name))
     if batch:

@@ -336,9 +336,10 @@ def run_worker(spec_path: Path) -> int:
     import torch
 
     torch.set_num_threads(1)
+    from mlsbrn_train.checkpoints import CKPT_NAME
     from mlsbrn_train.config import config_from_dict
     from mlsbrn_train.evaluate import evaluate_model
-    from mlsbrn_train.train import CKPT_NAME, train
+    from mlsbrn_train.train import train
 
     spec = json.loads(spec_path.read_text())
     run_dir = spec_path.parent
