@@ -173,17 +173,21 @@ def build_parser() -> argparse.ArgumentParser:
     )
     t.set_defaults(func=_cmd_train)
 
-    e = sub.add_parser("evaluate", help="evaluate a checkpoint (.pt) or an exported model (.onnx)")
+    e = sub.add_parser(
+        "evaluate",
+        help="score a checkpoint (.pt) or an exported model (.onnx) through the core's pipeline "
+        "(the scenes and metrics of benchmarks/accuracy.py)",
+    )
     e.add_argument("model")
     e.add_argument("--data", help="BONAI-format COCO JSON; default: a synthetic test split")
     e.add_argument("--images", help="image folder of --data (default: images/ beside it)")
-    e.add_argument("--n", type=int, default=20, help="synthetic test images (without --data)")
-    e.add_argument("--seed", type=int, default=12345, help="seed of the synthetic test split")
+    e.add_argument("--n", type=int, default=20, help="generated held-out scenes (without --data)")
+    e.add_argument("--seed", type=int, default=12345, help="seed of the first held-out scene")
     e.add_argument(
         "--tile-size",
         type=int,
         default=None,
-        help="synthetic tile size; a checkpoint runs at it (default: the model's)",
+        help="side of the generated scenes, px; a checkpoint runs at this tile (default: the model's tile)",
     )
     e.add_argument(
         "--styles", default="suburb,midrise", help="city styles of the synthetic split, comma-separated"
@@ -290,7 +294,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.set_defaults(func=_cmd_finetune)
 
     i = sub.add_parser(
-        "import-onnx", help="rebuild a training checkpoint from an exported model's weights (e.g. the default)"
+        "import-onnx",
+        help="rebuild a training checkpoint from an exported model's weights (e.g. the default)",
     )
     i.add_argument("model", metavar="MODEL.onnx")
     i.add_argument("-o", "--output", required=True, metavar="CKPT.pt")
