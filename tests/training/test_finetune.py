@@ -121,16 +121,30 @@ def test_finetune_writes_model_with_base_and_dataset(prepared, capsys):
 
 def test_finetune_clear_errors(prepared, tmp_path, capsys):
     d, _ = prepared
-    assert not DEFAULT_CHECKPOINT.exists()
-    code = train_main(["finetune", str(d / "ds"), "--out", str(tmp_path / "r"), "--quiet"])
+    # an unknown model exported without its checkpoint: says which checkpoint to pass, writes nothing
+    foreign = tmp_path / "foreign.onnx"
+    proto = onnx.load(str(DEFAULT_MODEL))
+    for p in proto.metadata_props:
+        if p.key == METADATA_KEY:
+            meta = json.loads(p.value)
+            meta["model_name"] = "someone-elses"
+            p.value = json.dumps(meta)
+    onnx.save(proto, str(foreign))
+    code = train_main(
+        ["finetune", str(d / "ds"), "--from", str(foreign), "--out", str(tmp_path / "r"), "--quiet"]
+    )
     err = capsys.readouterr().err.strip().splitlines()
-    assert code == 2 and len(err) == 1 and "--from RUN/last.pt" in err[0]
+    assert code == 2 and len(err) == 1 and "--from RUN/last.pt" in err[0] and "--config" in err[0]
+    assert not (tmp_path / "r").exists()
     if not torch.cuda.is_available():
         with pytest.raises(InputError, match="CUDA is not available"):
             finetune(d / "ds", tmp_path / "r", base=d / "base" / "last.pt", steps=1, device="cuda")
     with pytest.raises(InputError, match="not a dataset made by `mlsbrn prepare`"):
         finetune(d / "scene", tmp_path / "r", base=d / "base" / "last.pt", steps=1)
-    # an ONNX model without its checkpoint (the embedded default): says which checkpoint to pass
-    with pytest.raises(InputError, match="inference weights only"):
+    # the embedded default has no checkpoint: its weights are rebuilt from the ONNX file into the run folder
+    with pytest.raises(InputError, match="needs an output folder"):
         resolve_base(DEFAULT_MODEL)
-    assert not (tmp_path / "r").exists()
+    if not DEFAULT_CHECKPOINT.exists():
+        base = resolve_base("default", work_dir=tmp_path / "r2")
+        assert base == tmp_path / "r2" / "base.pt" and base.is_file()
+        assert torch.load(base, weights_only=False)["source_onnx"]["model_name"] == "mlsbrn-default"

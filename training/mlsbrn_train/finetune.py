@@ -1,9 +1,10 @@
 """Fine-tune a trained model on a dataset made by ``mlsbrn prepare`` (``mlsbrn-train finetune``).
 
 The base weights come from a training checkpoint (``last.pt``): ``default`` is the default model's
-checkpoint when one is shipped with this package (:data:`DEFAULT_CHECKPOINT`), a ``.pt`` path is used as
-is, and an exported ``MODEL.onnx`` is traced back to the checkpoint it was exported from (``MODEL.pt``
-beside it, or the checkpoint its metadata names). The network (the base's own config) trains with the
+checkpoint when one is shipped with this package (:data:`DEFAULT_CHECKPOINT`), else the embedded default
+ONNX model's weights rebuilt into ``OUT/base.pt`` (:mod:`mlsbrn_train.onnx_weights`); a ``.pt`` path is used
+as is, and an exported ``MODEL.onnx`` is traced back to the checkpoint it was exported from (``MODEL.pt``
+beside it, or the checkpoint its metadata names), or rebuilt the same way when its recipe is known. The network (the base's own config) trains with the
 dataset's mixed levels (X^OH / X^H / X^N per tile, :mod:`mlsbrn_train.levels`), every loss term on, from
 the base's weights (:func:`mlsbrn_train.checkpoints.init_from_checkpoint`), with a fresh short schedule.
 
@@ -27,7 +28,8 @@ from mlsbrn_geo.io_atomic import atomic_path
 
 PathLike = Union[str, Path]
 
-#: Where a checkpoint of the shipped default model would live in this package (none is shipped now).
+#: Where a checkpoint of the shipped default model would live in this package (none is shipped: ``default``
+#: is rebuilt from the embedded ONNX model's weights, :mod:`mlsbrn_train.onnx_weights`).
 DEFAULT_CHECKPOINT = Path(__file__).resolve().parent / "weights" / "default.pt"
 #: The metrics printed before / after (keys of :meth:`FootprintEvaluator.summary`).
 SHOWN = (
@@ -80,17 +82,20 @@ def _fmt(v: Optional[float]) -> str:
     return "-" if v is None else f"{v:.3f}"
 
 
-def resolve_base(spec: Union[str, PathLike]) -> Path:
-    """The checkpoint to start from: ``"default"``, a ``.pt`` checkpoint or an exported ``.onnx``."""
+def resolve_base(spec: Union[str, PathLike], work_dir: Optional[PathLike] = None) -> Path:
+    """The checkpoint to start from: ``"default"``, a ``.pt`` checkpoint or an exported ``.onnx``.
+
+    ``default`` is the shipped checkpoint when there is one, else the embedded default ONNX model's
+    weights rebuilt into ``work_dir/base.pt`` (:mod:`mlsbrn_train.onnx_weights`); an ``.onnx`` is traced
+    to the checkpoint it was exported from, else rebuilt the same way when its recipe is known.
+    """
     s = str(spec)
     if s == "default":
         if DEFAULT_CHECKPOINT.is_file():
             return DEFAULT_CHECKPOINT
-        raise InputError(
-            "no checkpoint of the default model is shipped with mlsbrn_train (the ONNX default holds "
-            "inference weights only); pass --from RUN/last.pt, the checkpoint a model was exported from "
-            "(scripts/train_default.sh writes runs/default_lite0/last.pt)"
-        )
+        from mlsbrn_geo.api import default_model_path
+
+        return _rebuilt(default_model_path(), work_dir, "default")
     p = Path(s)
     if not p.is_file():
         raise InputError(
@@ -102,11 +107,29 @@ def resolve_base(spec: Union[str, PathLike]) -> Path:
     for cand in (p.with_suffix(".pt"), _named(meta.get("checkpoint"), p.parent)):
         if cand is not None and cand.is_file():
             return cand
-    raise InputError(
-        f"--from {p}: an ONNX model holds inference weights only, and the checkpoint it was exported from "
-        f"was not found ({p.with_suffix('.pt').name} beside it, or its metadata's training.checkpoint); "
-        "pass that checkpoint with --from RUN/last.pt"
-    )
+    return _rebuilt(p, work_dir, str(p))
+
+
+def _rebuilt(onnx_path: Path, work_dir: Optional[PathLike], spec: str) -> Path:
+    """``work_dir/base.pt``: the weights of ``onnx_path`` as a checkpoint (the network's recipe known)."""
+    from .onnx_weights import checkpoint_from_onnx
+
+    if work_dir is None:
+        raise InputError(f"--from {spec}: rebuilding its weights from the ONNX file needs an output folder")
+    target = Path(work_dir) / "base.pt"
+    if not target.is_file():
+        made = not Path(work_dir).exists()
+        Path(work_dir).mkdir(parents=True, exist_ok=True)
+        try:
+            checkpoint_from_onnx(onnx_path, target)
+        except InputError as exc:
+            if made:
+                Path(work_dir).rmdir()
+            raise InputError(
+                f"--from {spec}: no checkpoint beside the ONNX file and its weights cannot be rebuilt ({exc}); "
+                "pass the checkpoint it was exported from with --from RUN/last.pt"
+            ) from None
+    return target
 
 
 def _named(value: Any, folder: Path) -> Optional[Path]:
@@ -218,13 +241,13 @@ def finetune(
         raise InputError("--device cuda requested but CUDA is not available; use --device cpu")
     ds = Path(dataset)
     meta = read_dataset(ds)
-    ckpt_in = resolve_base(base)
     out_dir = Path(out)
     target = out_dir / "model.onnx"
     if target.exists() and not overwrite:
         raise OutputError(f"{target} exists; pass --overwrite or another --out")
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(f"{out_dir} is a file; give a folder with --out")
+    ckpt_in = resolve_base(base, work_dir=out_dir)
     st = read_checkpoint(ckpt_in, prefix="--from: ")
     base_cfg = st.train_config()
     base_info = {

@@ -213,6 +213,7 @@ def checkpoint_from_onnx(
     proto = _load(onnx_path)
     meta = metadata_of(proto)
     cfg = recipe_config(meta, config)
+    torch.manual_seed(0)  # the parts the graph lacks start from the same fresh values every time
     model = build_model(cfg.model, gsd_m=float(meta.get("gsd_m", 0.5)), load_pretrained=False)
     state, report = state_dict_from_onnx(proto, model)
     if not report.named:
