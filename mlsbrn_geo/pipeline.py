@@ -412,6 +412,21 @@ def reconstruct_source(
     run_plan = plan(source, meta, options)
     runner, tta = with_tta(predictor, options.tta, run_plan.settings.post.score_threshold)
     results = run_tiles(source, runner, run_plan, progress, cancel)
+    return finish_run(source, predictor, options, run_plan, results, tta, t_start)
+
+
+def finish_run(
+    source: RasterSource,
+    predictor: Predictor,
+    options: ReconstructOptions,
+    run_plan: RunPlan,
+    results: List[TileBuildings],
+    tta: int,
+    t_start: float,
+) -> Reconstruction:
+    """merge -> view -> assemble -> record on every tile's result (in tile-index order), wherever the
+    tiles ran (here, or on a Dask cluster: :mod:`mlsbrn_geo.distributed`)."""
+    meta = predictor.metadata
     t_post = time.perf_counter()
     merged = merge_tiles(results)
     predicted = predicted_view(results, merged, meta, run_plan)
