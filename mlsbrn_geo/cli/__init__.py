@@ -20,7 +20,7 @@ from .. import __version__
 from ..errors import MlsbrnError
 
 #: Sub-command modules (in ``mlsbrn_geo.cli``), in the order ``mlsbrn --help`` lists them.
-COMMANDS = ["synth", "reconstruct", "info", "evaluate", "demo", "prepare"]
+COMMANDS = ["synth", "reconstruct", "reconstruct_many", "info", "evaluate", "demo", "prepare"]
 
 
 def build_parser() -> argparse.ArgumentParser:
