@@ -63,6 +63,9 @@ def test_notebook_runs_top_to_bottom_and_draws_the_buildings(path, tmp_path):
     assert len(figures) >= 3 and all(f.startswith(b"\x89PNG") for f in figures)
     assert (tmp_path / "out" / "notebook" / "buildings.gpkg").is_file()
     assert (tmp_path / "out" / "notebook" / "buildings.city.json").is_file()
+    assert (tmp_path / "out" / "notebook" / "buildings.parquet").is_file()
+    assert f"{n} buildings read back from GeoParquet, CRS EPSG:" in text  # the same buildings, with a CRS
+    assert "offset error n/a" not in text and " px, height MAE" in text  # the truth's offsets are measured
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
