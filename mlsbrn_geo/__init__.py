@@ -7,8 +7,8 @@ model file with its embedded metadata (:mod:`mlsbrn_geo.contract`) is the contra
     res = mlsbrn_geo.reconstruct("scene.tif")        # embedded default model
     res.to_gpkg("buildings.gpkg"); res.to_cityjson("buildings.city.json")
 
-``reconstruct``, ``ReconstructionResult`` and ``default_model_path`` are loaded on first use, so that
-``import mlsbrn_geo`` stays light.
+``reconstruct``, ``ReconstructionResult``, ``default_model_path`` and ``reconstruct_many`` (many scenes
+on Dask, :mod:`mlsbrn_geo.distributed`) are loaded on first use, so that ``import mlsbrn_geo`` stays light.
 """
 
 from typing import Any
@@ -16,7 +16,7 @@ from typing import Any
 __version__ = "0.1.0"
 
 _API = ("reconstruct", "ReconstructionResult", "default_model_path")
-__all__ = ["__version__", *_API]
+__all__ = ["__version__", *_API, "reconstruct_many"]
 
 
 def __getattr__(name: str) -> Any:
@@ -24,4 +24,8 @@ def __getattr__(name: str) -> Any:
         from . import api
 
         return getattr(api, name)
+    if name == "reconstruct_many":
+        from .distributed import reconstruct_many
+
+        return reconstruct_many
     raise AttributeError(f"module 'mlsbrn_geo' has no attribute {name!r}")
