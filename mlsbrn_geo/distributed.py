@@ -476,11 +476,12 @@ class _Run:
         t_first = time.perf_counter()
         self._report(t_first)
         try:
+            arrivals = distributed.as_completed(list(pending))
             while pending:
                 check(self.cancel)
-                try:
-                    ready = distributed.wait(list(pending), timeout=0.5, return_when="FIRST_COMPLETED").done
-                except TimeoutError:
+                ready = arrivals.next_batch(block=False) if arrivals.has_ready() else []
+                if not ready:
+                    time.sleep(0.05)  # cancel (and Ctrl-C) are seen within this
                     continue
                 for f in ready:
                     sp, _ = pending.pop(f)
