@@ -27,7 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Dict, List, Optional, Sequence, Tuple, Union
 
-from .errors import InputError, MlsbrnError
+from .errors import Cancelled, InputError, MlsbrnError
 from .io_atomic import atomic_path
 from .model import Predictor
 from .options import ReconstructOptions
@@ -488,6 +488,11 @@ class _Run:
                     self._take(sp, _result(f))
                     self._report(t_first)
             check(self.cancel)
+        except Cancelled:
+            raise Cancelled(
+                f"cancelled; {self._n_done()} of {self.total} tiles are done and kept in {self.out}: run the "
+                "same call again to resume"
+            ) from None
         finally:
             if pending:
                 self.client.cancel(list(pending))

@@ -175,7 +175,7 @@ def test_cancelled_run_resumes_only_missing_tiles(tmp_path, client, mosaic):
             token.cancel()
 
     oracle = CountingOracle(truth, first, delay_s=0.3, **ORACLE)
-    with pytest.raises(Cancelled):
+    with pytest.raises(Cancelled, match="run the same call again to resume"):
         reconstruct_many(
             [vrt], out, model=oracle, scheduler=client, tta=1, progress=cancel_at_five, cancel=token
         )
