@@ -76,9 +76,9 @@ def write_tile_geotiff(image: np.ndarray, gsd_m: float, path: PathLike) -> Any:
     """Write an RGB ``[H, W, 3]`` uint8 tile as a GeoTIFF whose pixels are ``gsd_m`` metres (north up,
     :data:`TILE_CRS`); returns its affine transform (pixel -> map)."""
     import rasterio
-    from rasterio.transform import from_origin
+    from affine import Affine
 
-    transform = from_origin(500000.0, 5000000.0, float(gsd_m), float(gsd_m))
+    transform = Affine(float(gsd_m), 0.0, 500000.0, 0.0, -float(gsd_m), 5000000.0)  # origin: top-left corner
     img = np.asarray(image)[..., :3]
     profile = dict(
         driver="GTiff",
