@@ -1,9 +1,14 @@
 #!/usr/bin/env bash
-# The recipe of the shipped default model, in three stages on the same generated tiles:
-#   stage 1: default_30_30_40.yaml, a 30/30/40 mix of X^OH / X^H / X^N, from scratch  -> runs/default
-#   stage 2: default_finetune.yaml, a 50/25/25 mix, from stage 1 with new PBC heads  -> runs/default_ft
+# The recipe of the shipped default model (0.5.0), in five stages:
+#   stage 1: default_30_30_40.yaml, a 30/30/40 mix of X^OH / X^H / X^N on generated 256 px tiles, from
+#            scratch                                                                     -> runs/default
+#   stage 2: default_finetune.yaml, a 50/25/25 mix, from stage 1 with new PBC heads     -> runs/default_ft
 #   stage 3: default_field.yaml, stage 2 frozen, the dense offset field (its own encoder, a copy of the
 #            stage-2 trunk) trained on its X^OH images                                -> runs/default_field
+#            exported as 0.4.1 (int8 conv kernels) and rebuilt from that file (import-onnx), as 0.5.0 was
+#   stage 4: sensor_finetune.yaml, every part on scenes generated on the fly (384 px, all four styles,
+#            native GSD 0.35-0.9 m, the sensor look), 1000 of its 2500 steps          -> runs/sensor_ft
+#   stage 5: sensor_terraced.yaml, stage 4 continued with the terraced style, 1800 steps -> runs/sensor_terraced
 # then export to ONNX (image angle, per-building offsets from the field, projected onto that angle; the
 # core draws footprints from the roof moved back by the offset unless told otherwise) and evaluate on
 # held-out synthetic scenes.
@@ -36,13 +41,25 @@ stage "$CONFIGS/default_30_30_40.yaml" runs/default
 stage "$CONFIGS/default_finetune.yaml" runs/default_ft   # init_from: runs/default/last.pt
 stage "$CONFIGS/default_field.yaml" runs/default_field   # init_from: runs/default_ft/last.pt
 
-# trained on 256 px tiles, exported for 512 px inference tiles (fewer overlaps; see docs/model-card.md)
-R=runs/default_field
+EXPORT="--int8-conv-weights --overwrite --tile-size 512 --max-building-px 160 --tta 4 \
+  --inference offset_field_rois=true --inference offset_project=true --footprint-source roof_offset"
+# stages 1-3 trained on 256 px tiles, exported for 512 px inference tiles (fewer overlaps; model card);
 # int8 conv kernels, float16 other weights (computed in float32): 27 MB instead of 50 MB with float16 only
-$PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --int8-conv-weights --overwrite \
-  --model-version "${VERSION:-0.4.1}" --tile-size 512 --max-building-px 160 --tta 4 \
-  --inference offset_field_rois=true --inference offset_project=true --footprint-source roof_offset
-$PY/mlsbrn-train evaluate $R/model.onnx --styles suburb,midrise,highrise,mixed --off-nadir 5,40 \
-  --n 16 --json $R/eval.json --overwrite
+R=runs/default_field
+# shellcheck disable=SC2086
+[ -f $R/model.onnx ] || $PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --model-version 0.4.1 $EXPORT
+[ -f runs/base041.pt ] || $PY/mlsbrn-train import-onnx $R/model.onnx -o runs/base041.pt
+if [ ! -f runs/sensor_ft/last.pt ] || [ "$($PY/python -c 'import sys,torch; print(torch.load(sys.argv[1], weights_only=False)["step"])' runs/sensor_ft/last.pt)" -lt 1000 ]; then
+  resume=""; [ -f runs/sensor_ft/last.pt ] && resume="--resume"
+  # shellcheck disable=SC2086
+  $PY/mlsbrn-train train "$CONFIGS/sensor_finetune.yaml" --out runs/sensor_ft --threads "${THREADS:-2}" --max-steps 1000 $resume $DEVICE
+fi
+stage "$CONFIGS/sensor_terraced.yaml" runs/sensor_terraced   # init_from: runs/sensor_ft/last.pt (step 1000)
+
+R=runs/sensor_terraced
+# shellcheck disable=SC2086
+$PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --model-version "${VERSION:-0.5.0}" $EXPORT
 $PY/python benchmarks/accuracy.py --model $R/model.onnx --json $R/accuracy.json
-# ship it: cp runs/default_field/model.onnx mlsbrn_geo/data/models/default.onnx
+$PY/python benchmarks/accuracy.py --model $R/model.onnx --gsd 0.3 --size 768 --bands pan --dtype uint16 \
+  --off-nadir 40,45 --json $R/accuracy_outside.json
+# ship it: cp runs/sensor_terraced/model.onnx mlsbrn_geo/data/models/default.onnx

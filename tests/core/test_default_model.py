@@ -34,4 +34,7 @@ def test_default_model_offsets_lean_along_its_image_angle():
     across = det.offsets[:, 0] * u[1] - det.offsets[:, 1] * u[0]
     assert (along >= -1e-3).all(), "an offset points against the image's lean"
     assert np.abs(across).max() < 1e-2 * max(1.0, float(np.abs(along).max()))
-    assert (along > 0.5).sum() >= len(det) // 2, "most buildings get a non-zero offset"
+    # of the buildings the core keeps (score >= the metadata's threshold), most lean by a pixel or more
+    kept = det.scores >= model.metadata.score_threshold
+    assert kept.sum() > 10
+    assert (along[kept] > 0.5).sum() >= kept.sum() // 2, "most buildings get a non-zero offset"

@@ -32,7 +32,10 @@ PathLike = Union[str, Path]
 
 CONFIGS = Path(__file__).resolve().parent / "configs"
 #: (model_name, model_version prefix) -> the config of the stage a shipped model was exported from.
-KNOWN_RECIPES: Dict[Tuple[str, str], Path] = {("mlsbrn-default", "0.4."): CONFIGS / "default_field.yaml"}
+KNOWN_RECIPES: Dict[Tuple[str, str], Path] = {
+    ("mlsbrn-default", "0.4."): CONFIGS / "default_field.yaml",
+    ("mlsbrn-default", "0.5."): CONFIGS / "sensor_terraced.yaml",
+}
 _PASS_THROUGH = {"Reshape", "InstanceNormalization", "Cast", "Identity", "Unsqueeze", "Squeeze"}
 
 
