@@ -50,4 +50,10 @@ def run(args: argparse.Namespace) -> int:
     print(
         f"height   : MAE {_fmt(m['height_mae_m'])} m  RMSE {_fmt(m['height_rmse_m'])} m over {m['n_matched']} matches"
     )
+    epe = m.get("offset_epe_px")
+    print(
+        f"offset   : EPE {_fmt(epe)} px"
+        if epe is not None
+        else "offset   : not measured (both files need offset_dx_px and offset_dy_px)"
+    )
     return 0

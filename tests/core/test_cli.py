@@ -114,7 +114,17 @@ def test_evaluate(files, tmp_path, capsys):
     m = json.loads(out)
     assert m["strict"]["f1"] == pytest.approx(1.0) and m["height_mae_m"] == pytest.approx(0.0, abs=1e-9)
     code, out, _ = run(["evaluate", tmp_path / "pred.gpkg", tmp_path / "truth.gpkg"], capsys)
-    assert code == 0 and "F1 1.000" in out
+    assert code == 0 and "F1 1.000" in out and "offset   : not measured" in out
+    # with offset fields on both sides the text names the offset error too (here 0 px)
+    for frame, path, layer in (
+        (t, "truth_o.gpkg", "buildings"),
+        (p.to_crs("EPSG:4326"), "pred_o.gpkg", "mine"),
+    ):
+        frame = frame.copy()
+        frame["offset_dx_px"], frame["offset_dy_px"] = 3.0, -4.0
+        frame.to_file(tmp_path / path, layer=layer, driver="GPKG")
+    code, out, _ = run(["evaluate", tmp_path / "pred_o.gpkg", tmp_path / "truth_o.gpkg"], capsys)
+    assert code == 0 and "offset   : EPE 0.000 px" in out
     code, _, err = run(["evaluate", tmp_path / "nope.gpkg", tmp_path / "truth.gpkg"], capsys)
     assert code != 0 and "no such file" in err
 
