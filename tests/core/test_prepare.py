@@ -377,7 +377,11 @@ def test_prepare_runs_without_torch(inputs, tmp_path):
     meta = json.loads((out / "dataset.json").read_text())
     # the default model's tiling: its training tile and GSD
     assert meta["tiling_from"].startswith("mlsbrn-default") and meta["gsd_m"] == 0.5
-    assert math.isclose(meta["tile_size"], 256)
+    from mlsbrn_geo.api import DEFAULT_MODEL
+    from mlsbrn_geo.model import OnnxModel
+
+    trained_on = OnnxModel(DEFAULT_MODEL, threads=1).metadata.training["tile_size"]
+    assert math.isclose(meta["tile_size"], trained_on)
 
 
 def test_roofs_without_heights_take_the_view_height(inputs, tmp_path):
