@@ -6,7 +6,7 @@ The mosaic is four GeoTIFFs (each a block rendered by the project's generator) j
 * single-process ``reconstruct`` of the mosaic and ``reconstruct_many`` on 1 and 2 worker processes:
   seconds (cluster start not included), the time ratio 1 / 2 workers, and whether the buildings are the
   same as the single process's (one-to-one, IoU > 0.99, same heights);
-* the peak RSS of each worker process (``ru_maxrss`` read in the worker, and psutil's current RSS) for
+* the peak RSS of each worker process (``VmHWM`` read in the worker, and psutil's current RSS) for
   ``--scenes`` separate scenes (default 2 and 8) on 2 workers: it does not grow with the number of inputs.
 
 ``--model fixture`` is the test fixture graph (one constant building per tile, no compute): the
@@ -104,15 +104,19 @@ def same_buildings(gpkg: Path, ref) -> str:
 
 
 def worker_memory() -> dict:
-    """(In a worker) its peak and current RSS, MB."""
-    import resource
-
+    """(In a worker) its peak RSS (Linux ``VmHWM``: this process image's high-water mark, MB) and its
+    current RSS (psutil). Not ``ru_maxrss``: a worker spawned by a nanny in a big client process
+    inherits the client's high-water mark there."""
     import psutil
 
-    return {
-        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
-        "rss_mb": psutil.Process().memory_info().rss / 2**20,
-    }
+    peak = float("nan")
+    try:
+        for line in Path("/proc/self/status").read_text().splitlines():
+            if line.startswith("VmHWM:"):
+                peak = int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return {"peak_mb": peak, "rss_mb": psutil.Process().memory_info().rss / 2**20}
 
 
 def run_many(inputs, out: Path, workers: int, model, tta: int):
