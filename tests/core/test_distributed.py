@@ -3,8 +3,8 @@ mosaic of four GeoTIFFs joined by a VRT, with a worker killed mid-run, and resum
 
 The predictor is the ground-truth oracle of ``_scenes.py`` (cheap; it pickles, so Dask scatters it to the
 workers); :class:`CountingOracle` leaves one file per model call so that the test can count the calls the
-worker processes made. The issue's 4096 x 4096 mosaic with the real model runs in
-``benchmarks/bench_distributed.py``; here the mosaic is 768 x 768 (16 tiles).
+worker processes made. The mosaic is the issue's 4096 x 4096 (four 2048 x 2048 GeoTIFFs); the same
+mosaic with the real model runs in ``benchmarks/bench_distributed.py``.
 """
 
 from __future__ import annotations
@@ -34,7 +34,7 @@ distributed = pytest.importorskip("distributed")
 from mlsbrn_geo.distributed import MANIFEST_NAME, find_inputs, reconstruct_many  # noqa: E402
 
 pytestmark = pytest.mark.slow
-ORACLE = dict(tile_size=256, max_building_px=64)
+ORACLE = dict(tile_size=512, max_building_px=64)
 
 
 class CountingOracle(Oracle):
@@ -61,9 +61,9 @@ def calls(folder: Path) -> int:
     return len(list(Path(folder).iterdir()))
 
 
-def write_mosaic(tmp: Path, size: int = 768):
+def write_mosaic(tmp: Path, size: int = 4096):
     """A scene cut into four GeoTIFFs (2 x 2) and joined again by ``gdalbuildvrt``: (truth, VRT path)."""
-    truth = write_scene(tmp / "whole.tif", size=size, n=12, tags=False, seed=7)
+    truth = write_scene(tmp / "whole.tif", size=size, n=48, tags=False, seed=7)
     half = size // 2
     parts = []
     with rasterio.open(truth.path) as ds:
@@ -135,11 +135,12 @@ def test_mosaic_identical_to_one_process(tmp_path, client, mosaic):
         progress=lambda d, t, m: seen.append((d, t, m)),
     )
     assert find_inputs([vrt.parent]) == find_inputs([vrt])  # a folder with a VRT: the VRT, not its parts
-    assert res.tiles == res.tiles_run == single.run["tiles"] == 16
+    n = single.run["tiles"]
+    assert res.tiles == res.tiles_run == n > 64
     assert_same_buildings(res.outputs["mosaic"], single)
     assert res.buildings == len(single.buildings)
     # progress for the whole run: 0 .. total, buildings so far and an ETA in the message
-    assert seen[0][:2] == (0, 16) and seen[-1][:2] == (16, 16)
+    assert seen[0][:2] == (0, n) and seen[-1][:2] == (n, n)
     assert f"{len(single.buildings)} buildings" in seen[-1][2] and "ETA" in seen[-1][2]
     merged = gpd.read_file(res.merged, layer="buildings")
     assert len(merged) == len(single.buildings) and set(merged["input"]) == {"mosaic"}
@@ -148,7 +149,7 @@ def test_mosaic_identical_to_one_process(tmp_path, client, mosaic):
 def test_worker_killed_mid_run(tmp_path, client, mosaic):
     truth, vrt, single = mosaic
     (tmp_path / "calls").mkdir()
-    oracle = CountingOracle(truth, tmp_path / "calls", delay_s=0.4, **ORACLE)
+    oracle = CountingOracle(truth, tmp_path / "calls", delay_s=0.1, **ORACLE)
     pids = sorted(client.run(os.getpid).values())
     killed = []
 
@@ -158,7 +159,7 @@ def test_worker_killed_mid_run(tmp_path, client, mosaic):
             killed.append(pids[0])
 
     res = reconstruct_many([vrt], tmp_path / "out", model=oracle, scheduler=client, tta=1, progress=kill_one)
-    assert killed and res.tiles_run == 16
+    assert killed and res.tiles_run == single.run["tiles"]
     assert pids[0] not in client.run(os.getpid).values()  # that worker process is gone
     assert_same_buildings(res.outputs["mosaic"], single)
 
@@ -174,25 +175,26 @@ def test_cancelled_run_resumes_only_missing_tiles(tmp_path, client, mosaic):
         if done >= 5:
             token.cancel()
 
-    oracle = CountingOracle(truth, first, delay_s=0.3, **ORACLE)
+    oracle = CountingOracle(truth, first, delay_s=0.1, **ORACLE)
     with pytest.raises(Cancelled, match="run the same call again to resume"):
         reconstruct_many(
             [vrt], out, model=oracle, scheduler=client, tta=1, progress=cancel_at_five, cancel=token
         )
     manifest = json.loads((out / MANIFEST_NAME).read_text())
     done = len(manifest["inputs"]["mosaic"]["done"])
-    assert 5 <= done < 16 and calls(first) >= done
+    n = single.run["tiles"]
+    assert 5 <= done < n and calls(first) >= done
     assert not (out / "mosaic.gpkg").exists()  # no output for an unfinished input
     assert not [p for p in out.iterdir() if ".mlsbrn-" in p.name]  # no temporaries left
     res = reconstruct_many([vrt], out, model=CountingOracle(truth, second, **ORACLE), scheduler=client, tta=1)
-    assert res.tiles_run == 16 - done
-    assert calls(second) == 16 - done  # only the missing tiles ran
+    assert res.tiles_run == n - done
+    assert calls(second) == n - done  # only the missing tiles ran
     assert_same_buildings(res.outputs["mosaic"], single)
     # a third run has nothing to do; other options refuse to mix with this run
     again = reconstruct_many(
         [vrt], out, model=CountingOracle(truth, second, **ORACLE), scheduler=client, tta=1
     )
-    assert again.tiles_run == 0 and calls(second) == 16 - done
+    assert again.tiles_run == 0 and calls(second) == n - done
     with pytest.raises(MlsbrnError, match="other options"):
         reconstruct_many([vrt], out, model=Oracle(truth, **ORACLE), scheduler=client, tta=1, min_area_m2=50.0)
 
