@@ -31,11 +31,12 @@ fi
 [ -f "$DATA/mix_50_25_25.json" ] || \
   $PY/mlsbrn-train split "$DATA/annotations.json" -o "$DATA/mix_50_25_25.json" --fractions 0.5 0.25 0.25 --seed 0
 
-stage() {  # stage CONFIG OUT
-  local resume=""
-  [ -f "$2/last.pt" ] && resume="--resume"
+stage() {  # stage CONFIG OUT [EXTRA ARGS]: resumes from OUT/last.pt; a finished stage does nothing
+  local cfg=$1 out=$2 resume=""
+  shift 2
+  [ -f "$out/last.pt" ] && resume="--resume"
   # shellcheck disable=SC2086
-  $PY/mlsbrn-train train "$1" --out "$2" --threads "${THREADS:-2}" $resume $DEVICE
+  $PY/mlsbrn-train train "$cfg" --out "$out" --threads "${THREADS:-2}" $resume $DEVICE "$@"
 }
 stage "$CONFIGS/default_30_30_40.yaml" runs/default
 stage "$CONFIGS/default_finetune.yaml" runs/default_ft   # init_from: runs/default/last.pt
@@ -49,11 +50,7 @@ R=runs/default_field
 # shellcheck disable=SC2086
 [ -f $R/model.onnx ] || $PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --model-version 0.4.1 $EXPORT
 [ -f runs/base041.pt ] || $PY/mlsbrn-train import-onnx $R/model.onnx -o runs/base041.pt
-if [ ! -f runs/sensor_ft/last.pt ] || [ "$($PY/python -c 'import sys,torch; print(torch.load(sys.argv[1], weights_only=False)["step"])' runs/sensor_ft/last.pt)" -lt 1000 ]; then
-  resume=""; [ -f runs/sensor_ft/last.pt ] && resume="--resume"
-  # shellcheck disable=SC2086
-  $PY/mlsbrn-train train "$CONFIGS/sensor_finetune.yaml" --out runs/sensor_ft --threads "${THREADS:-2}" --max-steps 1000 $resume $DEVICE
-fi
+stage "$CONFIGS/sensor_finetune.yaml" runs/sensor_ft --max-steps 1000   # 1000 of its 2500-step schedule
 stage "$CONFIGS/sensor_terraced.yaml" runs/sensor_terraced   # init_from: runs/sensor_ft/last.pt (step 1000)
 
 R=runs/sensor_terraced

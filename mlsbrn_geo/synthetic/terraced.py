@@ -67,6 +67,8 @@ def terrace_block(
         family = ("tar", "dark", "concrete") if flat else ("dark", "tile", "brown", "dark")
         row_rgb = _ROOF_FAMILIES[family[int(rng.integers(len(family)))]][0]
         facade, glass = palette.facade(rng)
+        # a gabled row: ridge along the row, planes toward the street and the garden (scene-px directions)
+        dirs = [] if flat else [rot @ np.array([0.0, -1.0]), rot @ np.array([0.0, 1.0])]
         cuts = row_cuts(bx0, bx1, (p.lot_m[0] * px, p.lot_m[1] * px), rng)
         for xa, xb in zip(cuts[:-1], cuts[1:]):
             if rng.random() > p.occupancy:
@@ -74,12 +76,10 @@ def terrace_block(
             ring = [(xa, y0), (xb, y0), (xb, y1), (xa, y1)]
             n0 = len(pts)
             pts.extend(ring)
-            dirs: List[np.ndarray] = []
-            if not flat:  # ridge along the row, planes toward the street and the garden
+            if not flat:  # ridge (2 points), then the two plane quads
                 ym = (y0 + y1) / 2
                 pts.extend([(xa, ym), (xb, ym), (xa, y0), (xb, y0), (xb, ym), (xa, ym)])
                 pts.extend([(xa, ym), (xb, ym), (xb, y1), (xa, y1)])
-                dirs = [rot @ np.array([0.0, -1.0]), rot @ np.array([0.0, 1.0])]
             bld = LayoutBuilding(
                 id=next_id + len(pending),
                 rings=[],

@@ -145,6 +145,8 @@ def test_finetune_clear_errors(prepared, tmp_path, capsys):
     with pytest.raises(InputError, match="needs an output folder"):
         resolve_base(DEFAULT_MODEL)
     if not DEFAULT_CHECKPOINT.exists():
+        (tmp_path / "r2").mkdir()
+        (tmp_path / "r2" / "base.pt").write_bytes(b"left by an earlier run of another base")
         base = resolve_base("default", work_dir=tmp_path / "r2")
-        assert base == tmp_path / "r2" / "base.pt" and base.is_file()
+        assert base == tmp_path / "r2" / "base.pt" and base.is_file()  # rebuilt, not the stale file
         assert torch.load(base, weights_only=False)["source_onnx"]["model_name"] == "mlsbrn-default"

@@ -87,7 +87,7 @@ def test_rebuilt_model_reproduces_the_onnx_outputs(tiny_export):
         np.testing.assert_allclose(a, b, atol=2e-3, rtol=1e-3, err_msg=name)
 
 
-def test_default_model_rebuilds_and_runs_like_the_product(tmp_path, capsys):
+def test_default_model_rebuilds_with_only_unused_heads_fresh(tmp_path, capsys):
     out = tmp_path / "base.pt"
     assert train_main(["import-onnx", str(DEFAULT_MODEL), "-o", str(out)]) == 0
     line = capsys.readouterr().out

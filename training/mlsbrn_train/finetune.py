@@ -111,24 +111,25 @@ def resolve_base(spec: Union[str, PathLike], work_dir: Optional[PathLike] = None
 
 
 def _rebuilt(onnx_path: Path, work_dir: Optional[PathLike], spec: str) -> Path:
-    """``work_dir/base.pt``: the weights of ``onnx_path`` as a checkpoint (the network's recipe known)."""
+    """``work_dir/base.pt``: the weights of ``onnx_path`` as a checkpoint (the network's recipe known).
+
+    Rebuilt on every call (about a second): a ``base.pt`` left by an earlier run may hold another base."""
     from .onnx_weights import checkpoint_from_onnx
 
     if work_dir is None:
         raise InputError(f"--from {spec}: rebuilding its weights from the ONNX file needs an output folder")
     target = Path(work_dir) / "base.pt"
-    if not target.is_file():
-        made = not Path(work_dir).exists()
-        Path(work_dir).mkdir(parents=True, exist_ok=True)
-        try:
-            checkpoint_from_onnx(onnx_path, target)
-        except InputError as exc:
-            if made:
-                Path(work_dir).rmdir()
-            raise InputError(
-                f"--from {spec}: no checkpoint beside the ONNX file and its weights cannot be rebuilt ({exc}); "
-                "pass the checkpoint it was exported from with --from RUN/last.pt"
-            ) from None
+    made = not Path(work_dir).exists()
+    Path(work_dir).mkdir(parents=True, exist_ok=True)
+    try:
+        checkpoint_from_onnx(onnx_path, target, overwrite=True)
+    except InputError as exc:
+        if made:
+            Path(work_dir).rmdir()
+        raise InputError(
+            f"--from {spec}: no checkpoint beside the ONNX file and its weights cannot be rebuilt ({exc}); "
+            "pass the checkpoint it was exported from with --from RUN/last.pt"
+        ) from None
     return target
 
 

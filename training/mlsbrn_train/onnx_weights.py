@@ -88,6 +88,9 @@ def _named_arrays(proto) -> Dict[str, np.ndarray]:
             out[name[: -len("__fp16")]] = arr.astype(np.float32)
         else:
             out[name] = arr.astype(np.float32) if arr.dtype == np.float16 else arr
+    for n in proto.graph.node:  # constants the exporter deduplicated: an Identity of another initializer
+        if n.op_type == "Identity" and n.input[0] in out and n.output[0] not in out:
+            out[n.output[0]] = out[n.input[0]]
     return out
 
 
@@ -98,9 +101,6 @@ def _norm_constants(proto, arrays: Dict[str, np.ndarray]) -> Dict[str, Tuple[np.
     for n in proto.graph.node:
         for i in n.input:
             consumers.setdefault(i, []).append(n)
-    for n in proto.graph.node:  # constants the exporter deduplicated: Identity of another initializer
-        if n.op_type == "Identity" and n.input[0] in arrays and n.output[0] not in arrays:
-            arrays[n.output[0]] = arrays[n.input[0]]
     found: Dict[str, Tuple[np.ndarray, np.ndarray]] = {}
     for node in proto.graph.node:
         if node.op_type != "Mul" or len(node.input) != 2:
@@ -109,14 +109,8 @@ def _norm_constants(proto, arrays: Dict[str, np.ndarray]) -> Dict[str, Tuple[np.
         data = [i for i in node.input if i not in const]
         if len(const) != 1 or len(data) != 1 or arrays[const[0]].ndim != 3:
             continue
-        src = producer.get(data[0])
-        while src is not None and src.op_type in _PASS_THROUGH:
-            src = producer.get(src.input[0])
-        if (
-            src is None
-            or src.op_type != "Conv"
-            or not any(p.op_type == "InstanceNormalization" for p in _chain(producer, data[0]))
-        ):
+        passed, src = _upstream(producer, data[0])
+        if src is None or src.op_type != "Conv" or "InstanceNormalization" not in passed:
             continue
         adds = [c for c in consumers.get(node.output[0], []) if c.op_type == "Add"]
         shift = [i for a in adds for i in a.input if i.startswith("onnx::") and i in arrays]
@@ -126,11 +120,14 @@ def _norm_constants(proto, arrays: Dict[str, np.ndarray]) -> Dict[str, Tuple[np.
     return found
 
 
-def _chain(producer, name: str):
+def _upstream(producer, name: str):
+    """Walk up from tensor ``name`` through shape and norm ops: (their op types, the first other node)."""
+    passed = []
     node = producer.get(name)
     while node is not None and node.op_type in _PASS_THROUGH:
-        yield node
+        passed.append(node.op_type)
         node = producer.get(node.input[0])
+    return passed, node
 
 
 def state_dict_from_onnx(proto, model) -> Tuple[Dict, ImportReport]:
@@ -176,7 +173,7 @@ def state_dict_from_onnx(proto, model) -> Tuple[Dict, ImportReport]:
         report.fresh.append(key)
     report.unused = [
         n
-        for n, a in arrays.items()
+        for n in arrays
         if n not in taken and not n.startswith("onnx::") and n not in ("model.pixel_mean", "model.pixel_std")
     ]
     return {**own, **new}, report
