@@ -9,7 +9,13 @@ import pytest
 import torch
 from mlsbrn_train.cli import main as train_main
 from mlsbrn_train.config import load_config, packaged_config
-from mlsbrn_train.finetune import DEFAULT_CHECKPOINT, finetune, resolve_base
+from mlsbrn_train.finetune import (
+    DEFAULT_CHECKPOINT,
+    base_export_settings,
+    combine_datasets,
+    finetune,
+    resolve_base,
+)
 from mlsbrn_train.train import train
 
 from mlsbrn_geo.api import DEFAULT_MODEL
@@ -150,3 +156,91 @@ def test_finetune_clear_errors(prepared, tmp_path, capsys):
         base = resolve_base("default", work_dir=tmp_path / "r2")
         assert base == tmp_path / "r2" / "base.pt" and base.is_file()  # rebuilt, not the stale file
         assert torch.load(base, weights_only=False)["source_onnx"]["model_name"] == "mlsbrn-default"
+
+
+def test_several_prepared_datasets_train_together(prepared, tmp_path, capsys):
+    """One dataset per image, as a user prepares them: `finetune DS1 DS2` trains on the tiles of both."""
+    d, rep = prepared
+    second = tmp_path / "ds2"
+    rep2 = prepare_dataset(
+        d / "scene" / "image.tif",
+        d / "scene" / "truth.gpkg",
+        second,
+        val_fraction=0.0,
+        tile_size=128,
+        gsd_m=0.5,
+        overlap_px=32,
+    )
+    merged = combine_datasets([d / "ds", second], tmp_path / "combined")
+    train_json = json.loads((merged / "train.json").read_text())
+    meta = json.loads((merged / "dataset.json").read_text())
+    assert len(train_json["images"]) == rep.train_tiles + rep2.train_tiles == meta["train_tiles"]
+    assert meta["val_tiles"] == rep.val_tiles and meta["sources"] == [str(d / "ds"), str(second)]
+    ids = [r["id"] for r in train_json["images"]]
+    assert len(set(ids)) == len(ids)
+    assert len({a["id"] for a in train_json["annotations"]}) == len(train_json["annotations"])
+    # every tile is found and keeps its own annotations (the second dataset has no heights: X^N)
+    from mlsbrn_train.data.coco import CocoBuildings
+
+    ds = CocoBuildings(merged / "train.json", merged)
+    levels = [ds.level(i) for i in range(len(ds))]
+    assert levels.count("N") == rep2.train_tiles and all(ds.image_path(r).is_file() for r in ds.images)
+    run = tmp_path / "run"
+    code = train_main(
+        [
+            "finetune",
+            str(d / "ds"),
+            str(second),
+            "--from",
+            str(d / "base" / "last.pt"),
+            "--steps",
+            "1",
+            "--out",
+            str(run),
+            "--quiet",
+            "--no-eval",
+            "--batch-size",
+            "1",
+        ]
+    )
+    assert code == 0
+    tr = json.loads(
+        {p.key: p.value for p in onnx.load(str(run / "model.onnx")).metadata_props}[METADATA_KEY]
+    )["training"]
+    assert tr["dataset"]["sources"] == [str(d / "ds"), str(second)]
+    assert tr["dataset"]["train_tiles"] == rep.train_tiles + rep2.train_tiles
+    # datasets cut with another tiling cannot train together: one line naming the fix, nothing written
+    other = tmp_path / "ds3"
+    prepare_dataset(
+        d / "scene" / "image.tif", d / "scene" / "truth.gpkg", other, tile_size=96, gsd_m=0.5, overlap_px=32
+    )
+    capsys.readouterr()
+    code = train_main(
+        [
+            "finetune",
+            str(d / "ds"),
+            str(other),
+            "--from",
+            str(d / "base" / "last.pt"),
+            "--out",
+            str(tmp_path / "r3"),
+            "--quiet",
+        ]
+    )
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "tile_size" in err[0] and "--tile-size" in err[0]
+    assert not (tmp_path / "r3").exists()
+
+
+def test_finetuned_model_keeps_the_base_models_export_settings():
+    """From the default ONNX: its tile, TTA, footprint source, threshold and int8/float16 storage."""
+
+    proto = onnx.load(str(DEFAULT_MODEL), load_external_data=False)
+    meta = json.loads({p.key: p.value for p in proto.metadata_props}[METADATA_KEY])
+    got = base_export_settings("default")
+    assert got["tile_size"] == meta["tile_size"] and got["tta"] == meta["tta"]
+    assert got["footprint_source"] == meta["footprint_source"]
+    assert got["max_building_px"] == meta["max_building_px"]
+    assert got["int8_conv_weights"] is meta["architecture"]["weights_dtype"].startswith("int8")
+    assert base_export_settings(DEFAULT_MODEL) == got
+    assert base_export_settings("some/run/last.pt") == {}

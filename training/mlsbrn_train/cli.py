@@ -271,7 +271,12 @@ def build_parser() -> argparse.ArgumentParser:
     s.set_defaults(func=_cmd_split)
 
     f = sub.add_parser("finetune", help="fine-tune a model on a dataset made by `mlsbrn prepare`")
-    f.add_argument("dataset", metavar="DATASET", help="folder written by mlsbrn prepare")
+    f.add_argument(
+        "dataset",
+        metavar="DATASET",
+        nargs="+",
+        help="folder(s) written by mlsbrn prepare (one per image; several train together)",
+    )
     f.add_argument(
         "--from",
         dest="base",

@@ -21,7 +21,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Dict, Optional, Union
+from typing import Any, Dict, List, Optional, Sequence, Union
 
 from mlsbrn_geo.errors import InputError, OutputError
 from mlsbrn_geo.io_atomic import atomic_path
@@ -140,7 +140,8 @@ def _named(value: Any, folder: Path) -> Optional[Path]:
     return q if q.is_absolute() else folder / q
 
 
-def _onnx_training(path: Path) -> Dict[str, Any]:
+def _onnx_metadata(path: Path) -> Dict[str, Any]:
+    """The contract metadata of an ONNX file as a plain dict (``{}`` when it has none)."""
     import onnx
 
     from mlsbrn_geo.contract import METADATA_KEY
@@ -151,9 +152,46 @@ def _onnx_training(path: Path) -> Dict[str, Any]:
         raise InputError(f"--from {path} is not a valid ONNX file ({str(exc)[:100]})") from None
     props = {p.key: p.value for p in proto.metadata_props}
     try:
-        return dict(json.loads(props.get(METADATA_KEY, "{}")).get("training") or {})
-    except (json.JSONDecodeError, AttributeError):
+        meta = json.loads(props.get(METADATA_KEY, "{}"))
+    except json.JSONDecodeError:
         return {}
+    return meta if isinstance(meta, dict) else {}
+
+
+def _onnx_training(path: Path) -> Dict[str, Any]:
+    return dict(_onnx_metadata(path).get("training") or {})
+
+
+def base_export_settings(spec: Union[str, PathLike]) -> Dict[str, Any]:
+    """Export options of the base model when it is an ONNX file (``default`` or ``MODEL.onnx``).
+
+    A fine-tuned model keeps its base's input tile, ``max_building_px``, default footprint source, TTA
+    copies, score threshold and weight storage (int8 / float16), so that it runs as fast, with the same
+    defaults, and is as small as the model it came from. A ``.pt`` base gives ``{}`` (export defaults).
+    """
+    s = str(spec)
+    if s == "default":
+        from mlsbrn_geo.api import default_model_path
+
+        path = Path(default_model_path())
+    elif s.lower().endswith(".onnx") and Path(s).is_file():
+        path = Path(s)
+    else:
+        return {}
+    meta = _onnx_metadata(path)
+    if not meta:
+        return {}
+    dtype = str((meta.get("architecture") or {}).get("weights_dtype", ""))
+    out: Dict[str, Any] = {
+        "tile_size": meta.get("tile_size"),
+        "max_building_px": meta.get("max_building_px"),
+        "footprint_source": meta.get("footprint_source", "rofe"),
+        "tta": int(meta.get("tta", 1)),
+        "score_threshold": float(meta.get("score_threshold", 0.5)),
+        "int8_conv_weights": dtype.startswith("int8"),
+        "fp16_weights": "float16" in dtype,
+    }
+    return {k: v for k, v in out.items() if v is not None}
 
 
 def read_dataset(dataset: PathLike) -> Dict[str, Any]:
@@ -171,6 +209,92 @@ def read_dataset(dataset: PathLike) -> Dict[str, Any]:
         raise InputError(f"{meta_path} is not valid JSON ({exc})") from None
     meta["path"] = str(d)
     return meta
+
+
+#: dataset.json fields that must agree across the datasets trained together (the tiling).
+SAME_TILING = ("tile_size", "gsd_m")
+
+
+def _sum_counts(into: Dict[str, Any], add: Dict[str, Any]) -> None:
+    for k, v in (add or {}).items():
+        if isinstance(v, dict):
+            _sum_counts(into.setdefault(k, {}), v)
+        elif isinstance(v, (int, float)):
+            into[k] = into.get(k, 0) + v
+
+
+def combine_datasets(datasets: Sequence[PathLike], work_dir: PathLike) -> Path:
+    """Several ``mlsbrn prepare`` datasets (one per image, as a user has them) as one, in ``work_dir``.
+
+    Writes ``work_dir/train.json`` and ``val.json`` (image and annotation ids renumbered, ``file_name``
+    the absolute path of each tile, ``source_dataset`` its folder) and ``dataset.json`` (the shared tiling,
+    summed counts, the source folders). The datasets must share their tiling (tile size and GSD): the
+    tiles of one model. One dataset is returned as it is.
+    """
+    paths = [Path(d) for d in datasets]
+    if not paths:
+        raise InputError("no dataset given; pass one or more folders written by mlsbrn prepare")
+    metas = [read_dataset(d) for d in paths]
+    if len(paths) == 1:
+        return paths[0]
+    first = metas[0]
+    for d, m in zip(paths[1:], metas[1:]):
+        for key in SAME_TILING:
+            if m.get(key) != first.get(key):
+                raise InputError(
+                    f"{d} has {key} {m.get(key)} but {paths[0]} has {first.get(key)}; prepare every image "
+                    "with the same --tile-size and --gsd (the model's) to train them together"
+                )
+    merged: Dict[str, Any] = {k: first.get(k) for k in SAME_TILING}
+    merged.update(generator="mlsbrn-train finetune (datasets combined)", sources=[str(d) for d in paths])
+    counts: Dict[str, Any] = {}
+    for m in metas:
+        _sum_counts(
+            counts,
+            {
+                k: m.get(k)
+                for k in (
+                    "train_tiles",
+                    "val_tiles",
+                    "annotations",
+                    "buildings",
+                    "building_levels",
+                    "tile_levels",
+                )
+            },
+        )
+    merged.update(counts)
+    out = Path(work_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    for split in ("train", "val"):
+        images: List[Dict[str, Any]] = []
+        anns: List[Dict[str, Any]] = []
+        categories: List[Dict[str, Any]] = [{"id": 1, "name": "building"}]
+        for d in paths:
+            f = d / f"{split}.json"
+            if not f.is_file():
+                continue
+            coco = json.loads(f.read_text())
+            categories = coco.get("categories") or categories
+            new_id = {}
+            for rec in coco.get("images", []):
+                new_id[rec["id"]] = len(images) + 1
+                images.append(
+                    {
+                        **rec,
+                        "id": new_id[rec["id"]],
+                        "file_name": str((d / rec["file_name"]).resolve()),
+                        "source_dataset": str(d),
+                    }
+                )
+            for a in coco.get("annotations", []):
+                if a["image_id"] in new_id:
+                    anns.append({**a, "id": len(anns) + 1, "image_id": new_id[a["image_id"]]})
+        with atomic_path(out / f"{split}.json", overwrite=True) as t:
+            t.write_text(json.dumps({"images": images, "annotations": anns, "categories": categories}))
+    with atomic_path(out / "dataset.json", overwrite=True) as t:
+        t.write_text(json.dumps(merged, indent=2))
+    return out
 
 
 def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, **opts: Any):
@@ -203,7 +327,7 @@ def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, *
 
 
 def finetune(
-    dataset: PathLike,
+    dataset: Union[PathLike, Sequence[PathLike]],
     out: PathLike,
     base: Union[str, PathLike] = "default",
     steps: int = 200,
@@ -219,11 +343,14 @@ def finetune(
     """Fine-tune ``base`` on a ``mlsbrn prepare`` dataset into ``out`` and export ``out/model.onnx``.
 
     Args:
-        dataset: the folder written by ``mlsbrn prepare`` (``train.json``, ``val.json``, ``images/``).
+        dataset: the folder written by ``mlsbrn prepare`` (``train.json``, ``val.json``, ``images/``), or a
+            list of them (one per image, same tiling): combined into ``out/dataset`` and trained together.
         base: ``"default"``, a checkpoint ``.pt``, or an exported ``.onnx`` (see :func:`resolve_base`).
         steps: optimiser steps (batches of ``batch_size`` tiles, default the base's).
         lr: SGD learning rate (default 0.002, a tenth of a from-scratch run's).
-        export_tile_size: input side of the exported model, px (default: the dataset's tile).
+        export_tile_size: input side of the exported model, px (default: the base model's when it is an
+            ONNX file, else the dataset's tile). The export keeps the base's defaults and weight storage
+            (:func:`base_export_settings`).
         evaluate: measure the base and the result on the dataset's ``val.json`` (the checkpoints through the
             core's pipeline, :func:`mlsbrn_train.evaluate.evaluate_model`, score >= 0.4).
 
@@ -240,8 +367,9 @@ def finetune(
         raise InputError(f"--steps {steps}: give at least 1")
     if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise InputError("--device cuda requested but CUDA is not available; use --device cpu")
-    ds = Path(dataset)
-    meta = read_dataset(ds)
+    sources = [dataset] if isinstance(dataset, (str, Path)) else list(dataset)
+    for d in sources:
+        read_dataset(d)  # every folder checked before anything is written
     out_dir = Path(out)
     target = out_dir / "model.onnx"
     if target.exists() and not overwrite:
@@ -249,6 +377,8 @@ def finetune(
     if out_dir.exists() and not out_dir.is_dir():
         raise OutputError(f"{out_dir} is a file; give a folder with --out")
     ckpt_in = resolve_base(base, work_dir=out_dir)
+    ds = combine_datasets(sources, out_dir / "dataset")
+    meta = read_dataset(ds)
     st = read_checkpoint(ckpt_in, prefix="--from: ")
     base_cfg = st.train_config()
     base_info = {
@@ -278,6 +408,7 @@ def finetune(
     loaded = load_model(ckpt_out, "cpu")
     ds_info = {
         "path": str(ds),
+        "sources": meta.get("sources", [str(ds)]),
         "image": meta.get("image"),
         "footprints": meta.get("footprints"),
         "tile_size": meta.get("tile_size"),
@@ -288,9 +419,10 @@ def finetune(
         "tile_levels": meta.get("tile_levels"),
     }
     tmp = out_dir / ".model.finetune.part.onnx"
-    export_model(
-        loaded.model, loaded.config, tmp, overwrite=True, step=loaded.step, tile_size=export_tile_size
-    )
+    settings = base_export_settings(base)
+    if export_tile_size:
+        settings["tile_size"] = int(export_tile_size)
+    export_model(loaded.model, loaded.config, tmp, overwrite=True, step=loaded.step, **settings)
     try:
         _record_in_metadata(tmp, target, overwrite, base_info, ds_info)
     finally:
@@ -346,6 +478,8 @@ def _record_in_metadata(
 __all__ = [
     "DEFAULT_CHECKPOINT",
     "FinetuneResult",
+    "base_export_settings",
+    "combine_datasets",
     "finetune",
     "finetune_config",
     "read_dataset",
