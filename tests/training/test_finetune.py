@@ -13,6 +13,7 @@ from mlsbrn_train.finetune import (
     DEFAULT_CHECKPOINT,
     base_export_settings,
     combine_datasets,
+    export_settings,
     finetune,
     resolve_base,
 )
@@ -244,3 +245,8 @@ def test_finetuned_model_keeps_the_base_models_export_settings():
     assert got["int8_conv_weights"] is meta["architecture"]["weights_dtype"].startswith("int8")
     assert base_export_settings(DEFAULT_MODEL) == got
     assert base_export_settings("some/run/last.pt") == {}
+    # footprints and heights only (no X^OH tile): the trained footprint head, ROFE, becomes the default
+    no_oh = {"tile_levels": {"train": {"N": 5, "H": 2}, "val": {"OH": 1}}}
+    assert export_settings("default", no_oh)["footprint_source"] == "rofe"
+    with_oh = {"tile_levels": {"train": {"N": 5, "OH": 1}}}
+    assert export_settings("default", with_oh, 640) == {**got, "tile_size": 640}

@@ -297,6 +297,28 @@ def combine_datasets(datasets: Sequence[PathLike], work_dir: PathLike) -> Path:
     return out
 
 
+def export_settings(
+    base: Union[str, PathLike], meta: Dict[str, Any], tile_size: Optional[int] = None
+) -> Dict[str, Any]:
+    """Export options of a model fine-tuned from ``base`` on a dataset (``meta``: its dataset.json).
+
+    The base's (:func:`base_export_settings`), with ``tile_size`` (px) when given, and ``rofe`` as the
+    footprint source when the dataset has no X^OH tiles: without them the roof mask and offset heads learn
+    nothing new, and the footprints the labels trained are the ROFE head's.
+    """
+    settings = base_export_settings(base)
+    if settings.get("footprint_source", "rofe") != "rofe" and not _has_level(meta, "OH"):
+        settings["footprint_source"] = "rofe"
+    if tile_size:
+        settings["tile_size"] = int(tile_size)
+    return settings
+
+
+def _has_level(meta: Dict[str, Any], level: str) -> bool:
+    """Whether a dataset's training tiles include ``level`` (``dataset.json``'s ``tile_levels``)."""
+    return int(((meta.get("tile_levels") or {}).get("train") or {}).get(level, 0)) > 0
+
+
 def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, **opts: Any):
     """The base's config turned into a fine-tuning config on ``dataset`` (every level, every loss term)."""
     from .config import SensorConfig, validate
@@ -350,7 +372,8 @@ def finetune(
         lr: SGD learning rate (default 0.002, a tenth of a from-scratch run's).
         export_tile_size: input side of the exported model, px (default: the base model's when it is an
             ONNX file, else the dataset's tile). The export keeps the base's defaults and weight storage
-            (:func:`base_export_settings`).
+            (:func:`base_export_settings`), except that a dataset without X^OH tiles makes ``rofe`` the
+            footprint source (the only footprint head such labels train).
         evaluate: measure the base and the result on the dataset's ``val.json`` (the checkpoints through the
             core's pipeline, :func:`mlsbrn_train.evaluate.evaluate_model`, score >= 0.4).
 
@@ -419,9 +442,7 @@ def finetune(
         "tile_levels": meta.get("tile_levels"),
     }
     tmp = out_dir / ".model.finetune.part.onnx"
-    settings = base_export_settings(base)
-    if export_tile_size:
-        settings["tile_size"] = int(export_tile_size)
+    settings = export_settings(base, meta, export_tile_size)
     export_model(loaded.model, loaded.config, tmp, overwrite=True, step=loaded.step, **settings)
     try:
         _record_in_metadata(tmp, target, overwrite, base_info, ds_info)
@@ -480,6 +501,7 @@ __all__ = [
     "FinetuneResult",
     "base_export_settings",
     "combine_datasets",
+    "export_settings",
     "finetune",
     "finetune_config",
     "read_dataset",
