@@ -86,6 +86,8 @@ def _cmd_export(args) -> int:
         int8_conv_weights=args.int8_conv_weights,
         tta=args.tta,
         score_threshold=args.score_threshold,
+        int8_activations=args.int8_activations,
+        calibration_tiles=args.calibration_tiles,
     )
     print(
         f"wrote {args.output}: {meta.model_name} {meta.model_version}, tile {meta.tile_size} px, gsd {meta.gsd_m} m"
@@ -217,6 +219,18 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="store conv kernels as int8 per channel and the rest as float16 (about a quarter of the "
         "file; computed in float32)",
+    )
+    x.add_argument(
+        "--int8-activations",
+        action="store_true",
+        help="quantise the Convs statically (int8 weights and activations, QDQ, calibrated on generated "
+        "tiles): faster on CPU; measure the accuracy cost with benchmarks/accuracy.py",
+    )
+    x.add_argument(
+        "--calibration-tiles",
+        type=int,
+        default=32,
+        help="generated tiles the --int8-activations ranges are calibrated on (default 32)",
     )
     x.add_argument(
         "--tile-size",

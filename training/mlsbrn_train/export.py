@@ -20,7 +20,7 @@ import torch
 from torch import Tensor, nn
 
 from mlsbrn_geo.contract import INPUT_NAME, OUTPUT_NAMES, ModelContractError, ModelMetadata, Normalisation
-from mlsbrn_geo.errors import OutputError
+from mlsbrn_geo.errors import InputError, OutputError
 from mlsbrn_geo.io_atomic import atomic_path, check_writable
 
 from . import __version__
@@ -199,6 +199,8 @@ def export_model(
     int8_conv_weights: bool = False,
     tta: int = 1,
     score_threshold: float = 0.5,
+    int8_activations: bool = False,
+    calibration_tiles: int = 32,
 ):
     """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`.
 
@@ -211,9 +213,16 @@ def export_model(
     ``footprint_source`` (``rofe`` or ``roof_offset``) is the source the core uses when the user names none,
     ``tta`` the number of test-time tile copies (:mod:`mlsbrn_geo.tta`; 1, 2, 4 or 8) and
     ``score_threshold`` the default detection threshold (0..1, measure it on a validation split).
+    ``int8_activations`` quantises the Convs statically (weights and activations int8, QDQ; ranges from
+    ``calibration_tiles`` generated tiles; :mod:`mlsbrn_train.quantize`): onnxruntime runs them as int8
+    kernels, faster on CPU, at a measured accuracy cost; not combined with the weight-storage options.
     """
     import onnx
 
+    if int8_activations and (int8_conv_weights or fp16_weights):
+        raise InputError(
+            "--int8-activations quantises the weights itself: drop --int8-conv-weights / --fp16-weights"
+        )
     check_writable(output, overwrite)
     tile = int(tile_size or cfg.data.tile_size)
     if tile % 32:
@@ -256,13 +265,30 @@ def export_model(
         entry = proto.metadata_props.add()
         entry.key, entry.value = k, v
     onnx.checker.check_model(proto)
-    with atomic_path(output, overwrite=overwrite) as tmp:
-        onnx.save(proto, str(tmp))
+    if int8_activations:
+        _save_quantized(proto, output, overwrite, tile, float(cfg.data.default_gsd_m), calibration_tiles)
+    else:
+        with atomic_path(output, overwrite=overwrite) as tmp:
+            onnx.save(proto, str(tmp))
     check = onnx.load(str(output), load_external_data=False)
     try:
         return ModelMetadata.from_props({p.key: p.value for p in check.metadata_props}, source=str(output))
     except ModelContractError as exc:  # pragma: no cover - would be a bug here
         raise OutputError(f"exported metadata does not validate: {exc}") from None
+
+
+def _save_quantized(proto, output, overwrite: bool, tile: int, gsd_m: float, n_tiles: int) -> None:
+    """The float graph ``proto`` statically quantised into ``output`` (:mod:`mlsbrn_train.quantize`)."""
+    import tempfile
+
+    import onnx
+
+    from .quantize import calibration_tiles, quantize_model
+
+    with tempfile.TemporaryDirectory() as tmp:
+        float_path = Path(tmp) / "float.onnx"
+        onnx.save(proto, str(float_path))
+        quantize_model(float_path, output, calibration_tiles(tile, gsd_m, n_tiles), overwrite=overwrite)
 
 
 def export_onnx(
@@ -278,6 +304,8 @@ def export_onnx(
     int8_conv_weights: bool = False,
     tta: int = 1,
     score_threshold: float = 0.5,
+    int8_activations: bool = False,
+    calibration_tiles: int = 32,
 ) -> ModelMetadata:
     """Export a training checkpoint (``last.pt``) to ``output`` (options as :func:`export_model`;
     ``inference`` overrides inference-only model keys, see :data:`~mlsbrn_train.config.INFERENCE_KEYS`)."""
@@ -298,6 +326,8 @@ def export_onnx(
         int8_conv_weights=int8_conv_weights,
         tta=tta,
         score_threshold=score_threshold,
+        int8_activations=int8_activations,
+        calibration_tiles=calibration_tiles,
     )
 
 

@@ -36,7 +36,18 @@ KNOWN_RECIPES: Dict[Tuple[str, str], Path] = {
     ("mlsbrn-default", "0.4."): CONFIGS / "default_field.yaml",
     ("mlsbrn-default", "0.5."): CONFIGS / "sensor_terraced.yaml",
 }
-_PASS_THROUGH = {"Reshape", "InstanceNormalization", "Cast", "Identity", "Unsqueeze", "Squeeze"}
+_PASS_THROUGH = {
+    "Reshape",
+    "InstanceNormalization",
+    "Cast",
+    "Identity",
+    "Unsqueeze",
+    "Squeeze",
+    "QuantizeLinear",  # the activation pairs of a statically quantised graph (QDQ)
+    "DequantizeLinear",
+}
+#: Suffixes onnxruntime's static quantiser gives a quantised initializer and the output of its dequantization.
+_QDQ_SUFFIX, _QDQ_OUTPUT = "_quantized", "_DequantizeLinear_Output"
 
 
 @dataclass
@@ -88,10 +99,37 @@ def _named_arrays(proto) -> Dict[str, np.ndarray]:
             out[name[: -len("__fp16")]] = arr.astype(np.float32)
         else:
             out[name] = arr.astype(np.float32) if arr.dtype == np.float16 else arr
-    for n in proto.graph.node:  # constants the exporter deduplicated: an Identity of another initializer
+    for n in proto.graph.node:
+        # constants the exporter deduplicated: an Identity of another initializer
         if n.op_type == "Identity" and n.input[0] in out and n.output[0] not in out:
             out[n.output[0]] = out[n.input[0]]
+        # static quantisation (QDQ): W = (q - zero_point) * scale, per channel along ``axis``
+        elif n.op_type == "DequantizeLinear" and n.input[0].endswith(_QDQ_SUFFIX) and n.input[0] in raw:
+            out[n.input[0][: -len(_QDQ_SUFFIX)]] = _dequantized(n, raw)
+            out.pop(n.input[0], None)
+    for n in proto.graph.node:  # scales and zero points are not parameters
+        if n.op_type in ("QuantizeLinear", "DequantizeLinear"):
+            for name in n.input[1:]:
+                out.pop(name, None)
     return out
+
+
+def _dequantized(node, raw: Dict[str, np.ndarray]) -> np.ndarray:
+    q = raw[node.input[0]].astype(np.float32)
+    scale = raw[node.input[1]].astype(np.float32)
+    zero = raw[node.input[2]].astype(np.float32) if len(node.input) > 2 and node.input[2] else 0.0
+    axis = next((a.i for a in node.attribute if a.name == "axis"), 1)
+    if np.ndim(scale) == 1 and scale.size > 1:
+        shape = [1] * q.ndim
+        shape[axis] = -1
+        scale = scale.reshape(shape)
+        zero = np.reshape(zero, shape) if np.ndim(zero) else zero
+    return (q - zero) * scale
+
+
+def _weight_name(name: str) -> str:
+    """The parameter name of a Conv weight input (a quantised graph feeds its dequantized copy)."""
+    return name[: -len(_QDQ_OUTPUT)] if name.endswith(_QDQ_OUTPUT) else name
 
 
 def _norm_constants(proto, arrays: Dict[str, np.ndarray]) -> Dict[str, Tuple[np.ndarray, np.ndarray]]:
@@ -116,7 +154,7 @@ def _norm_constants(proto, arrays: Dict[str, np.ndarray]) -> Dict[str, Tuple[np.
         shift = [i for a in adds for i in a.input if i.startswith("onnx::") and i in arrays]
         if len(shift) != 1:
             continue
-        found[src.input[1]] = (arrays[const[0]].reshape(-1), arrays[shift[0]].reshape(-1))
+        found[_weight_name(src.input[1])] = (arrays[const[0]].reshape(-1), arrays[shift[0]].reshape(-1))
     return found
 
 
@@ -174,7 +212,10 @@ def state_dict_from_onnx(proto, model) -> Tuple[Dict, ImportReport]:
     report.unused = [
         n
         for n in arrays
-        if n not in taken and not n.startswith("onnx::") and n not in ("model.pixel_mean", "model.pixel_std")
+        if n not in taken
+        and not n.startswith("onnx::")
+        and n not in ("model.pixel_mean", "model.pixel_std")
+        and n.rstrip("0123456789") not in taken  # the quantiser's per-use copies of a shared bias
     ]
     return {**own, **new}, report
 

@@ -1,0 +1,148 @@
+"""Static int8 quantisation of an exported model: Conv weights and activations in int8 (QDQ).
+
+``onnxruntime.quantization.quantize_static`` puts a QuantizeLinear / DequantizeLinear pair on every Conv
+input and output; onnxruntime then runs those Convs as int8 ``QLinearConv`` kernels (VNNI / AVX2 on x86),
+while the norms, RoI heads and post-processing stay float32. Weights are int8 per output channel
+(symmetric), activations uint8 per tensor, with ranges (min / max) calibrated on generated tiles read
+exactly as the core reads them (:func:`calibration_tiles`: every style, RGB and panchromatic, 8 and 11 bit,
+0.3-1.0 m resampled to the model GSD, off-nadir 5-45 deg; seeds from :data:`CALIBRATION_FIRST_SEED`, never
+a training or held-out seed). The accuracy cost is measured with ``benchmarks/accuracy.py`` (model card).
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import tempfile
+from pathlib import Path
+from typing import Iterator, List, Optional, Union
+
+import numpy as np
+
+from mlsbrn_geo.io_atomic import atomic_path
+
+PathLike = Union[str, Path]
+
+#: Seed of the first calibration scene (training tiles use seeds from 1000, the validation split 800000,
+#: the test split 900000, fine-tuning measurements 700000).
+CALIBRATION_FIRST_SEED = 600_000
+#: How the weights are stored and computed (the contract metadata's ``architecture.weights_dtype``).
+WEIGHTS_DTYPE = "int8 QDQ: Conv weights per channel and activations per tensor (static, calibrated)"
+
+
+def calibration_tiles(
+    tile_size: int, gsd_m: float, n_tiles: int = 32, first_seed: int = CALIBRATION_FIRST_SEED
+) -> List[np.ndarray]:
+    """``n_tiles`` model inputs ``[1, 3, tile, tile]`` float32 (0..255), from generated scenes written as
+    GeoTIFFs and read through :class:`mlsbrn_geo.raster.RasterSource` with the core's tiling (resampled
+    from the scene GSD to ``gsd_m``, edge tiles zero-padded)."""
+    from mlsbrn_geo.raster import RasterSource
+    from mlsbrn_geo.synthetic import STYLES, SceneSpec, render_scene
+    from mlsbrn_geo.synthetic.io import write_geotiff
+    from mlsbrn_geo.tiling import plan_tiles
+
+    rng = np.random.default_rng(first_seed)
+    tiles: List[np.ndarray] = []
+    with tempfile.TemporaryDirectory() as tmp:
+        i = 0
+        while len(tiles) < n_tiles:
+            gsd = float(rng.uniform(0.3, 1.0))
+            size = int(min(1024, max(128, round(tile_size * gsd_m / gsd))))
+            spec = SceneSpec(
+                size=size,
+                seed=first_seed + i,
+                style=STYLES[i % len(STYLES)],
+                gsd_m=gsd,
+                off_nadir_deg=float(rng.uniform(5.0, 45.0)),
+                bands=("rgb", "pan")[(i // len(STYLES)) % 2],
+                dtype=("uint8", "uint16")[(i // (2 * len(STYLES))) % 2],
+            )
+            path = Path(tmp) / f"scene{i}.tif"
+            write_geotiff(render_scene(spec), path)
+            with RasterSource(path) as src:
+                scale = (gsd_m / src.gsd_xy_m[0], gsd_m / src.gsd_xy_m[1])
+                for job in plan_tiles(src.width, src.height, tile_size, 0, scale).jobs:
+                    out_h, out_w = job.out_shape
+                    rgb, valid = src.read(job.rio_window, out_shape=(out_h, out_w))
+                    img = np.zeros((1, 3, tile_size, tile_size), dtype=np.float32)
+                    img[0, :, :out_h, :out_w] = np.where(valid[None], rgb, 0.0)
+                    tiles.append(img)
+                    if len(tiles) == n_tiles:
+                        break
+            i += 1
+    return tiles
+
+
+class _Reader:
+    """The ``CalibrationDataReader`` protocol of onnxruntime over a list of input tiles."""
+
+    def __init__(self, input_name: str, tiles: List[np.ndarray]) -> None:
+        self._it: Iterator[np.ndarray] = iter(tiles)
+        self._name = input_name
+
+    def get_next(self) -> Optional[dict]:
+        t = next(self._it, None)
+        return None if t is None else {self._name: t}
+
+
+def quantize_model(
+    float_model: PathLike,
+    output: PathLike,
+    tiles: List[np.ndarray],
+    overwrite: bool = False,
+) -> int:
+    """Quantise the float32 export ``float_model`` into ``output`` (atomic), ranges from ``tiles``.
+
+    The contract metadata is kept, with ``architecture.weights_dtype`` and the calibration recorded.
+    Returns the number of Convs quantised."""
+    import onnx
+    from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
+
+    from mlsbrn_geo.contract import METADATA_KEY, ModelMetadata
+
+    src = onnx.load(str(float_model), load_external_data=False)
+    input_name = src.graph.input[0].name
+    root = logging.getLogger()
+    level = root.level
+    root.setLevel(logging.ERROR)  # the quantiser logs advice (pre-processing, shared biases) as warnings
+    with tempfile.TemporaryDirectory() as tmp:
+        q_path = Path(tmp) / "q.onnx"
+        try:
+            quantize_static(
+                str(float_model),
+                str(q_path),
+                _Reader(input_name, tiles),
+                quant_format=QuantFormat.QDQ,
+                op_types_to_quantize=["Conv"],
+                per_channel=True,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                calibrate_method=CalibrationMethod.MinMax,
+            )
+        finally:
+            root.setLevel(level)
+        proto = onnx.load(str(q_path))
+    dequantized = {n.output[0] for n in proto.graph.node if n.op_type == "DequantizeLinear"}
+    n_conv = sum(1 for n in proto.graph.node if n.op_type == "Conv" and n.input[1] in dequantized)
+    for p in proto.metadata_props:
+        if p.key == METADATA_KEY:
+            d = json.loads(p.value)
+            arch = dict(d.get("architecture") or {})
+            arch["weights_dtype"] = WEIGHTS_DTYPE
+            arch["quantization"] = {
+                "tool": "onnxruntime.quantization.quantize_static",
+                "format": "QDQ",
+                "ops": ["Conv"],
+                "calibration": f"MinMax on {len(tiles)} generated tiles",
+                "convs": n_conv,
+            }
+            d["architecture"] = arch
+            p.value = json.dumps(d, sort_keys=True)
+    ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props}, source=str(output))
+    onnx.checker.check_model(proto)
+    with atomic_path(output, overwrite=overwrite) as tmp_out:
+        onnx.save(proto, str(tmp_out))
+    return n_conv
+
+
+__all__ = ["CALIBRATION_FIRST_SEED", "WEIGHTS_DTYPE", "calibration_tiles", "quantize_model"]
