@@ -250,3 +250,26 @@ def test_finetuned_model_keeps_the_base_models_export_settings():
     assert export_settings("default", no_oh)["footprint_source"] == "rofe"
     with_oh = {"tile_levels": {"train": {"N": 5, "OH": 1}}}
     assert export_settings("default", with_oh, 640) == {**got, "tile_size": 640}
+
+
+def test_a_quantised_base_gives_a_quantised_model_calibrated_on_the_dataset(prepared, tmp_path):
+    """A statically quantised base (QDQ) is fine-tuned in float and quantised again, with activation
+    ranges from the dataset's own tiles."""
+    import shutil
+
+    from mlsbrn_train.checkpoints import load_model
+    from mlsbrn_train.export import export_model
+
+    d, rep = prepared
+    loaded = load_model(d / "base" / "last.pt", "cpu")
+    base = tmp_path / "q8.onnx"
+    export_model(loaded.model, loaded.config, base, int8_activations=True, calibration_tiles=2)
+    shutil.copy(d / "base" / "last.pt", tmp_path / "q8.pt")  # its checkpoint beside it
+    assert export_settings(base, {"tile_levels": {"train": {"OH": 1}}})["int8_activations"] is True
+    res = finetune(
+        d / "ds", tmp_path / "run", base=base, steps=1, batch_size=1, evaluate=False, progress=False
+    )
+    meta = json.loads({p.key: p.value for p in onnx.load(res.model).metadata_props}[METADATA_KEY])
+    q = meta["architecture"]["quantization"]
+    assert meta["architecture"]["weights_dtype"].startswith("int8 QDQ")
+    assert q["calibration"] == f"MinMax on {min(32, rep.train_tiles)} tiles given"

@@ -13,7 +13,7 @@ import copy
 import io
 import warnings
 from pathlib import Path
-from typing import Dict, Optional, Tuple
+from typing import Dict, List, Optional, Tuple
 
 import numpy as np
 import torch
@@ -201,6 +201,7 @@ def export_model(
     score_threshold: float = 0.5,
     int8_activations: bool = False,
     calibration_tiles: int = 32,
+    calibration: Optional[List[np.ndarray]] = None,
 ):
     """Trace ``model`` to ``output`` (atomic); return the embedded :class:`ModelMetadata`.
 
@@ -214,7 +215,7 @@ def export_model(
     ``tta`` the number of test-time tile copies (:mod:`mlsbrn_geo.tta`; 1, 2, 4 or 8) and
     ``score_threshold`` the default detection threshold (0..1, measure it on a validation split).
     ``int8_activations`` quantises the Convs statically (weights and activations int8, QDQ; ranges from
-    ``calibration_tiles`` generated tiles; :mod:`mlsbrn_train.quantize`): onnxruntime runs them as int8
+    ``calibration_tiles`` generated tiles, or the given ``calibration`` inputs; :mod:`mlsbrn_train.quantize`): onnxruntime runs them as int8
     kernels, faster on CPU, at a measured accuracy cost; not combined with the weight-storage options.
     """
     import onnx
@@ -266,7 +267,15 @@ def export_model(
         entry.key, entry.value = k, v
     onnx.checker.check_model(proto)
     if int8_activations:
-        _save_quantized(proto, output, overwrite, tile, float(cfg.data.default_gsd_m), calibration_tiles)
+        source = "tiles given"
+        if calibration is None:
+            from .quantize import calibration_tiles as generated
+
+            calibration, source = (
+                generated(tile, float(cfg.data.default_gsd_m), calibration_tiles),
+                "generated tiles",
+            )
+        _save_quantized(proto, output, overwrite, calibration, source)
     else:
         with atomic_path(output, overwrite=overwrite) as tmp:
             onnx.save(proto, str(tmp))
@@ -277,18 +286,18 @@ def export_model(
         raise OutputError(f"exported metadata does not validate: {exc}") from None
 
 
-def _save_quantized(proto, output, overwrite: bool, tile: int, gsd_m: float, n_tiles: int) -> None:
+def _save_quantized(proto, output, overwrite: bool, tiles: List[np.ndarray], source: str) -> None:
     """The float graph ``proto`` statically quantised into ``output`` (:mod:`mlsbrn_train.quantize`)."""
     import tempfile
 
     import onnx
 
-    from .quantize import calibration_tiles, quantize_model
+    from .quantize import quantize_model
 
     with tempfile.TemporaryDirectory() as tmp:
         float_path = Path(tmp) / "float.onnx"
         onnx.save(proto, str(float_path))
-        quantize_model(float_path, output, calibration_tiles(tile, gsd_m, n_tiles), overwrite=overwrite)
+        quantize_model(float_path, output, tiles, overwrite=overwrite, source=source)
 
 
 def export_onnx(

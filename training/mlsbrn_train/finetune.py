@@ -166,7 +166,7 @@ def base_export_settings(spec: Union[str, PathLike]) -> Dict[str, Any]:
     """Export options of the base model when it is an ONNX file (``default`` or ``MODEL.onnx``).
 
     A fine-tuned model keeps its base's input tile, ``max_building_px``, default footprint source, TTA
-    copies, score threshold and weight storage (int8 / float16), so that it runs as fast, with the same
+    copies, score threshold and weight storage (int8 / float16, or static int8 quantisation), so that it runs as fast, with the same
     defaults, and is as small as the model it came from. A ``.pt`` base gives ``{}`` (export defaults).
     """
     s = str(spec)
@@ -188,7 +188,8 @@ def base_export_settings(spec: Union[str, PathLike]) -> Dict[str, Any]:
         "footprint_source": meta.get("footprint_source", "rofe"),
         "tta": int(meta.get("tta", 1)),
         "score_threshold": float(meta.get("score_threshold", 0.5)),
-        "int8_conv_weights": dtype.startswith("int8"),
+        "int8_activations": "QDQ" in dtype,
+        "int8_conv_weights": dtype.startswith("int8") and "QDQ" not in dtype,
         "fp16_weights": "float16" in dtype,
     }
     return {k: v for k, v in out.items() if v is not None}
@@ -443,6 +444,10 @@ def finetune(
     }
     tmp = out_dir / ".model.finetune.part.onnx"
     settings = export_settings(base, meta, export_tile_size)
+    if settings.get("int8_activations"):  # ranges from the user's own tiles, not generated ones
+        from .quantize import dataset_tiles
+
+        settings["calibration"] = dataset_tiles(ds / "train.json", ds)
     export_model(loaded.model, loaded.config, tmp, overwrite=True, step=loaded.step, **settings)
     try:
         _record_in_metadata(tmp, target, overwrite, base_info, ds_info)

@@ -73,6 +73,22 @@ def calibration_tiles(
     return tiles
 
 
+def dataset_tiles(annotations: PathLike, images: PathLike, n_tiles: int = 32) -> List[np.ndarray]:
+    """Up to ``n_tiles`` model inputs ``[1, 3, tile, tile]`` float32 from the tiles of a COCO dataset
+    (``mlsbrn prepare`` writes them as the core reads them: 8-bit RGB at the model GSD), evenly spaced."""
+    import rasterio
+
+    recs = json.loads(Path(annotations).read_text()).get("images", [])
+    if not recs:
+        return []
+    pick = np.unique(np.linspace(0, len(recs) - 1, min(n_tiles, len(recs))).round().astype(int))
+    tiles = []
+    for k in pick:
+        with rasterio.open(Path(images) / recs[k]["file_name"]) as src:
+            tiles.append(src.read((1, 2, 3)).astype(np.float32)[None])
+    return tiles
+
+
 class _Reader:
     """The ``CalibrationDataReader`` protocol of onnxruntime over a list of input tiles."""
 
@@ -90,10 +106,12 @@ def quantize_model(
     output: PathLike,
     tiles: List[np.ndarray],
     overwrite: bool = False,
+    source: str = "generated tiles",
 ) -> int:
     """Quantise the float32 export ``float_model`` into ``output`` (atomic), ranges from ``tiles``.
 
-    The contract metadata is kept, with ``architecture.weights_dtype`` and the calibration recorded.
+    The contract metadata is kept, with ``architecture.weights_dtype`` and the calibration (``source``:
+    what the tiles are) recorded.
     Returns the number of Convs quantised."""
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
@@ -133,7 +151,7 @@ def quantize_model(
                 "tool": "onnxruntime.quantization.quantize_static",
                 "format": "QDQ",
                 "ops": ["Conv"],
-                "calibration": f"MinMax on {len(tiles)} generated tiles",
+                "calibration": f"MinMax on {len(tiles)} {source}",
                 "convs": n_conv,
             }
             d["architecture"] = arch
@@ -145,4 +163,4 @@ def quantize_model(
     return n_conv
 
 
-__all__ = ["CALIBRATION_FIRST_SEED", "WEIGHTS_DTYPE", "calibration_tiles", "quantize_model"]
+__all__ = ["CALIBRATION_FIRST_SEED", "WEIGHTS_DTYPE", "calibration_tiles", "dataset_tiles", "quantize_model"]
