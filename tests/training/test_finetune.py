@@ -242,7 +242,9 @@ def test_finetuned_model_keeps_the_base_models_export_settings():
     assert got["tile_size"] == meta["tile_size"] and got["tta"] == meta["tta"]
     assert got["footprint_source"] == meta["footprint_source"]
     assert got["max_building_px"] == meta["max_building_px"]
-    assert got["int8_conv_weights"] is meta["architecture"]["weights_dtype"].startswith("int8")
+    dtype = meta["architecture"]["weights_dtype"]
+    assert got["int8_activations"] is ("QDQ" in dtype)  # statically quantised
+    assert got["int8_conv_weights"] is (dtype.startswith("int8") and "QDQ" not in dtype)  # int8 storage
     assert base_export_settings(DEFAULT_MODEL) == got
     assert base_export_settings("some/run/last.pt") == {}
     # footprints and heights only (no X^OH tile): the trained footprint head, ROFE, becomes the default
