@@ -171,11 +171,26 @@ def write_truth_gpkg(
                     geometry=gpd.GeoSeries([Polygon()], crs=crs)[:0],
                     crs=crs,
                 )
-            kw: Dict[str, Any] = {"layer": layer, "driver": "GPKG"}
             if layer == "roofs":
-                kw["mode"] = "a"
-            gdf.to_file(tmp, **kw)
+                _add_gpkg_layer(gdf, tmp, layer)
+            else:
+                gdf.to_file(tmp, layer=layer, driver="GPKG")
     return Path(path)
+
+
+def _add_gpkg_layer(gdf: Any, path: Path, layer: str) -> None:
+    """Add ``layer`` to the existing GeoPackage ``path``.
+
+    pyogrio appends a layer with ``mode="a"``. fiona 1.9 (geopandas 0.12 in QGIS's Debian 12 Python)
+    fails there ("NULL pointer error", nothing written) but adds a new layer to an existing
+    GeoPackage in mode ``"w"``; that is its way, taken only after its own error.
+    """
+    try:
+        gdf.to_file(path, layer=layer, driver="GPKG", mode="a")
+    except Exception as exc:
+        if not type(exc).__module__.startswith("fiona"):
+            raise
+        gdf.to_file(path, layer=layer, driver="GPKG", mode="w")
 
 
 # -------------------------------------------------------------------------------------------------

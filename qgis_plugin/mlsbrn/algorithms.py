@@ -25,9 +25,12 @@ from qgis.core import (
     QgsProcessingFeedback,
     QgsProcessingLayerPostProcessorInterface,
     QgsProcessingOutputNumber,
+    QgsProcessingParameterBoolean,
     QgsProcessingParameterEnum,
+    QgsProcessingParameterField,
     QgsProcessingParameterFile,
     QgsProcessingParameterFileDestination,
+    QgsProcessingParameterFolderDestination,
     QgsProcessingParameterNumber,
     QgsProcessingParameterRasterLayer,
     QgsProcessingParameterVectorDestination,
@@ -40,13 +43,13 @@ from qgis.core import (
 )
 
 from . import deps
-from .compat import NUMBER_DOUBLE, NUMBER_INTEGER, VECTOR_ANY, VECTOR_POLYGON, WRITER_NO_ERROR
+from .compat import FIELD_ANY, NUMBER_DOUBLE, NUMBER_INTEGER, VECTOR_ANY, VECTOR_POLYGON, WRITER_NO_ERROR
 
 deps.use_bundled_core()
 try:  # standard library only: importable wherever the core is, even without its compiled dependencies
-    from mlsbrn_geo import frontend
+    from mlsbrn_geo import frontend, prepare_frontend
 except ImportError:  # no core at all: the algorithms list and say what to install (canExecute)
-    frontend = None
+    frontend = prepare_frontend = None
 
 #: post-processors handed to QGIS (it keeps raw pointers: the Python objects must stay alive)
 _POST_PROCESSORS: List[Any] = []
@@ -139,6 +142,13 @@ class _MlsbrnAlgorithm(QgsProcessingAlgorithm):
         if not ok:
             raise _error(why)
 
+    def _model_file(self, parameters: Dict[str, Any], context: QgsProcessingContext) -> Optional[str]:
+        """The model file of parameter ``MODEL`` (None: empty, the embedded default), or a clear error."""
+        model = self.parameterAsFile(parameters, "MODEL", context) or None
+        if model is not None and not os.path.isfile(model):
+            raise _error(f"Model file {model} does not exist; choose an .onnx file or leave Model empty")
+        return model
+
 
 class ReconstructAlgorithm(_MlsbrnAlgorithm):
     """Reconstruct 3D buildings (footprint polygons + heights) from one off-nadir image."""
@@ -209,10 +219,7 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
     ) -> bool:
         self._require_dependencies()
         self._image = _gdal_file(self.parameterAsRasterLayer(parameters, self.INPUT, context), "Image")
-        model = self.parameterAsFile(parameters, self.MODEL, context) or None
-        if model is not None and not os.path.isfile(model):
-            raise _error(f"Model file {model} does not exist; choose an .onnx file or leave Model empty")
-        self._model = model
+        self._model = self._model_file(parameters, context)
         dem_layer = self.parameterAsRasterLayer(parameters, self.DEM, context)
         self._dem = _gdal_file(dem_layer, "DEM") if dem_layer is not None else None
         return True
@@ -238,7 +245,6 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
     ) -> Dict[str, Any]:
         from mlsbrn_geo.api import reconstruct
         from mlsbrn_geo.errors import Cancelled, MlsbrnError
-        from mlsbrn_geo.progress import CancelToken
 
         # here, not in prepareAlgorithm: a background run keeps only the layers its own context registers
         output = self.parameterAsOutputLayer(parameters, self.OUTPUT, context)
@@ -249,8 +255,7 @@ class ReconstructAlgorithm(_MlsbrnAlgorithm):
             kwargs = frontend.reconstruct_kwargs(self._values(parameters, context))
         except ValueError as exc:
             raise _error(str(exc)) from None
-        progress = _FeedbackProgress(feedback, share=90.0)
-        cancel = CancelToken(is_cancelled=feedback.isCanceled)
+        progress, cancel = _progress_and_cancel(feedback, share=90.0)
         feedback.pushInfo(f"Reconstructing buildings in {self._image}")
         try:
             result = reconstruct(self._image, progress=progress, cancel=cancel, **kwargs)
@@ -465,3 +470,139 @@ class _FeedbackProgress:
         self._message = text
         self._feedback.setProgressText(f"\n{text}" if self._console and self._dots else text)
         self._dots = False
+
+
+def _progress_and_cancel(feedback: QgsProcessingFeedback, share: float = 100.0) -> Tuple[Any, Any]:
+    """The core's progress callback and cancel token for a run driven by ``feedback``."""
+    from mlsbrn_geo.progress import CancelToken
+
+    return _FeedbackProgress(feedback, share=share), CancelToken(is_cancelled=feedback.isCanceled)
+
+
+class PrepareAlgorithm(_MlsbrnAlgorithm):
+    """An image and its footprint layer -> a multi-level training dataset (``mlsbrn prepare``)."""
+
+    INPUT = "INPUT"
+    FOOTPRINTS = "FOOTPRINTS"
+    HEIGHT_FIELD = "HEIGHT_FIELD"
+    LEVELS_FIELD = "LEVELS_FIELD"
+    STOREY_M = "STOREY_M"
+    ROOFS = "ROOFS"
+    VAL_FRACTION = "VAL_FRACTION"
+    USE_VIEW = "USE_VIEW"
+    MODEL = "MODEL"
+    OUTPUT = "OUTPUT"
+
+    def name(self) -> str:
+        return "prepare"
+
+    def displayName(self) -> str:
+        return _tr("Prepare training dataset")
+
+    def shortHelpString(self) -> str:
+        return _tr(
+            "Cuts the image into model tiles (as reconstruction does) and writes its buildings as a "
+            "training dataset for `mlsbrn-train finetune`: DATASET/images/*.tif, train.json, val.json "
+            "(COCO, BONAI conventions) and dataset.json (what was done). Each building gets the "
+            "supervision level its attributes support: footprint only, + height (a height field in "
+            "metres, or a levels field times the storey height), + roof offset (from the roof layer, or "
+            "from the height and the image's view angles).\n\n"
+            "Fields hold numbers (text such as '3' counts; missing, other text or 0: no height).\n"
+            "Validation fraction: the share of the tiles in a validation strip along the image's long "
+            "axis (0 .. 0.5); training tiles overlapping it are left out.\n"
+            "Model: the model whose tiling (tile size, GSD, overlap) is used; empty = the embedded "
+            "default model.\n"
+            "Dataset folder: a new or empty folder, or a dataset written earlier (it is replaced); "
+            "nothing is written there unless the whole dataset is."
+        )
+
+    def createInstance(self) -> PrepareAlgorithm:
+        return PrepareAlgorithm()
+
+    def initAlgorithm(self, config: Optional[Dict[str, Any]] = None) -> None:
+        core = prepare_frontend
+        if core is None:  # no core: listed without parameters, refuses to run (canExecute)
+            return
+
+        def text(name: str) -> str:
+            return _tr(core.LABELS[name])
+
+        self.addParameter(QgsProcessingParameterRasterLayer(self.INPUT, text(self.INPUT)))
+        self.addParameter(
+            QgsProcessingParameterVectorLayer(self.FOOTPRINTS, text(self.FOOTPRINTS), [VECTOR_POLYGON])
+        )
+        for name in (self.HEIGHT_FIELD, self.LEVELS_FIELD):  # any type: text fields such as OSM's levels
+            self.addParameter(
+                QgsProcessingParameterField(
+                    name, text(name), parentLayerParameterName=self.FOOTPRINTS, type=FIELD_ANY, optional=True
+                )
+            )
+        self.addParameter(
+            QgsProcessingParameterNumber(
+                self.STOREY_M, text(self.STOREY_M), type=NUMBER_DOUBLE, defaultValue=core.STOREY_M_DEFAULT,
+                minValue=0.1, maxValue=core.STOREY_M_MAX,
+            )
+        )  # fmt: skip
+        self.addParameter(
+            QgsProcessingParameterVectorLayer(self.ROOFS, text(self.ROOFS), [VECTOR_POLYGON], optional=True)
+        )
+        self.addParameter(
+            QgsProcessingParameterNumber(
+                self.VAL_FRACTION, text(self.VAL_FRACTION), type=NUMBER_DOUBLE,
+                defaultValue=core.VAL_FRACTION_DEFAULT, minValue=0.0, maxValue=core.VAL_FRACTION_MAX,
+            )
+        )  # fmt: skip
+        self.addParameter(
+            QgsProcessingParameterBoolean(self.USE_VIEW, text(self.USE_VIEW), defaultValue=True)
+        )
+        self.addParameter(
+            QgsProcessingParameterFile(self.MODEL, text(self.MODEL), extension="onnx", optional=True)
+        )
+        self.addParameter(QgsProcessingParameterFolderDestination(self.OUTPUT, text(self.OUTPUT)))
+
+    # -- layers -> files (the main thread: layers of the project are not thread-safe) -------------------
+    def prepareAlgorithm(
+        self, parameters: Dict[str, Any], context: QgsProcessingContext, feedback: QgsProcessingFeedback
+    ) -> bool:
+        self._require_dependencies()
+        image = _gdal_file(self.parameterAsRasterLayer(parameters, self.INPUT, context), "Image")
+        footprints = _vector_file(
+            self.parameterAsVectorLayer(parameters, self.FOOTPRINTS, context), "Footprint layer", context
+        )
+        roofs_layer = self.parameterAsVectorLayer(parameters, self.ROOFS, context)
+        values: Dict[str, Any] = {
+            self.INPUT: image,
+            self.FOOTPRINTS: footprints,
+            self.ROOFS: _vector_file(roofs_layer, "Roof layer", context) if roofs_layer is not None else None,
+            self.STOREY_M: self.parameterAsDouble(parameters, self.STOREY_M, context),
+            self.VAL_FRACTION: self.parameterAsDouble(parameters, self.VAL_FRACTION, context),
+            self.USE_VIEW: self.parameterAsBoolean(parameters, self.USE_VIEW, context),
+            self.MODEL: self._model_file(parameters, context),
+        }
+        for name in (self.HEIGHT_FIELD, self.LEVELS_FIELD):
+            fields = self.parameterAsFields(parameters, name, context)
+            values[name] = fields[0] if fields else None
+        self._values = values
+        return True
+
+    # -- the run (may be a background thread) ---------------------------------------------------------
+    def processAlgorithm(
+        self, parameters: Dict[str, Any], context: QgsProcessingContext, feedback: QgsProcessingFeedback
+    ) -> Dict[str, Any]:
+        from mlsbrn_geo.errors import Cancelled, MlsbrnError
+        from mlsbrn_geo.prepare import prepare_dataset
+
+        output = self.parameterAsFileOutput(parameters, self.OUTPUT, context)
+        kwargs = prepare_frontend.prepare_kwargs({**self._values, self.OUTPUT: output})
+        progress, cancel = _progress_and_cancel(feedback)
+        feedback.pushInfo(f"Preparing a training dataset from {kwargs['image']} and {kwargs['footprints']}")
+        try:
+            report = prepare_dataset(progress=progress, cancel=cancel, **kwargs)
+        except Cancelled:
+            feedback.pushInfo(prepare_frontend.cancelled_text(output))
+            return {}
+        except MlsbrnError as exc:
+            raise _error(prepare_frontend.for_gui(str(exc))) from None
+        feedback.setProgress(100.0)
+        feedback.pushInfo(prepare_frontend.summary_text(report))
+        return {self.OUTPUT: output}

@@ -4,7 +4,13 @@ from __future__ import annotations
 
 from typing import Any
 
-from qgis.core import Qgis, QgsProcessing, QgsProcessingParameterNumber, QgsVectorFileWriter
+from qgis.core import (
+    Qgis,
+    QgsProcessing,
+    QgsProcessingParameterField,
+    QgsProcessingParameterNumber,
+    QgsVectorFileWriter,
+)
 
 
 def _enum(new_path: str, old: Any, old_name: str) -> Any:
@@ -21,6 +27,7 @@ def _enum(new_path: str, old: Any, old_name: str) -> Any:
 NUMBER_DOUBLE = _enum("ProcessingNumberParameterType.Double", QgsProcessingParameterNumber, "Double")
 NUMBER_INTEGER = _enum("ProcessingNumberParameterType.Integer", QgsProcessingParameterNumber, "Integer")
 VECTOR_POLYGON = _enum("ProcessingSourceType.VectorPolygon", QgsProcessing, "TypeVectorPolygon")
+FIELD_ANY = _enum("ProcessingFieldParameterDataType.Any", QgsProcessingParameterField, "Any")
 VECTOR_ANY = _enum("ProcessingSourceType.VectorAnyGeometry", QgsProcessing, "TypeVectorAnyGeometry")
 WRITER_NO_ERROR = getattr(QgsVectorFileWriter, "NoError", None)
 if WRITER_NO_ERROR is None:  # QGIS 4: scoped enum

@@ -8,7 +8,7 @@ from typing import List
 from qgis.core import QgsProcessingProvider
 from qgis.PyQt.QtGui import QIcon
 
-from .algorithms import EvaluateAlgorithm, ReconstructAlgorithm
+from .algorithms import EvaluateAlgorithm, PrepareAlgorithm, ReconstructAlgorithm
 
 ICON_PATH = os.path.join(os.path.dirname(__file__), "icon.svg")
 
@@ -32,7 +32,7 @@ class MlsbrnProvider(QgsProcessingProvider):
         return ICON_PATH
 
     def loadAlgorithms(self) -> None:
-        for algorithm in (ReconstructAlgorithm(), EvaluateAlgorithm()):
+        for algorithm in (ReconstructAlgorithm(), EvaluateAlgorithm(), PrepareAlgorithm()):
             self.addAlgorithm(algorithm)
 
     def supportedOutputVectorLayerExtensions(self) -> List[str]:

@@ -17,7 +17,7 @@ def test_provider_registers_and_lists_its_algorithms(plugin):
     provider = QgsApplication.processingRegistry().providerById("mlsbrn")
     assert provider is not None
     ids = sorted(alg.id() for alg in provider.algorithms())
-    assert ids == ["mlsbrn:evaluate", "mlsbrn:reconstruct"]
+    assert ids == ["mlsbrn:evaluate", "mlsbrn:prepare", "mlsbrn:reconstruct"]
     assert QgsApplication.processingRegistry().algorithmById("mlsbrn:reconstruct").displayName() == (
         "Reconstruct 3D buildings"
     )
