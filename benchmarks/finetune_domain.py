@@ -47,12 +47,15 @@ HERE = Path(__file__).resolve().parent
 #: The target domain: generator settings outside the default's training ranges.
 DOMAIN = {"gsd_m": 0.3, "size": 768, "bands": "pan", "dtype": "uint16", "off_nadir": (40.0, 45.0)}
 TRAIN_FIRST_SEED = 700_000
-ARMS = ("xn", "xn_xh")
+ARMS = ("xn", "xn_xh", "xn_rofe")
+#: Extra ``finetune`` arguments per arm (``xn_rofe``: X^N only, and only the head X^N supervises trains).
+ARM_ARGS = {"xn_rofe": ["--train-only", "roi_heads.rofe_head"]}
 ARM_LABEL = {
     "default": "default (no fine-tuning)",
     "default_rofe": "default, ROFE footprints",
     "xn": "fine-tuned, X^N only",
     "xn_xh": "fine-tuned, X^N + X^H",
+    "xn_rofe": "fine-tuned, X^N only, ROFE head only",
 }
 
 
@@ -156,6 +159,13 @@ def stage_data(out: Path, n: int, share: float, parallel: int) -> Dict[str, Any]
     }
 
 
+def done_runs(out: Path, args) -> List[tuple]:
+    """(arm, seed) of every finished run, in arm order (what is evaluated and reported)."""
+    return [
+        (a, s) for a in ARMS for s in args.seeds if (out / "runs" / a / f"s{s}" / "minutes.txt").is_file()
+    ]
+
+
 def arm_datasets(out: Path, arm: str, n: int, share: float) -> List[str]:
     with_h = set(heights_images(n, share))
     return [
@@ -174,7 +184,7 @@ def finetune_cmd(out: Path, arm: str, seed: int, args) -> List[str]:
         *arm_datasets(out, arm, args.images, args.heights_share),
     ]
     cmd += ["--from", args.base, "--steps", str(args.steps), "--seed", str(seed), "--out", str(run)]
-    cmd += ["--no-eval", "--quiet", "--threads", "1", "--overwrite"]
+    cmd += ["--no-eval", "--quiet", "--threads", "1", "--overwrite", *ARM_ARGS.get(arm, [])]
     if args.lr is not None:
         cmd += ["--lr", str(args.lr)]
     return cmd
@@ -208,7 +218,7 @@ def one_thread_env() -> Dict[str, str]:
 
 def stage_finetune(out: Path, args) -> Dict[str, float]:
     jobs, names = [], []
-    for arm in ARMS:
+    for arm in args.arms:
         for seed in args.seeds:
             run = out / "runs" / arm / f"s{seed}"
             if (run / "model.onnx").is_file() and (run / "minutes.txt").is_file():
@@ -232,9 +242,8 @@ def held_out_args(args) -> List[str]:
 def models(out: Path, args) -> Dict[str, tuple]:
     """Name -> (model or None for the default, extra accuracy.py arguments)."""
     found: Dict[str, tuple] = {"default": (None, []), "default_rofe": (None, ["--footprint-source", "rofe"])}
-    for arm in ARMS:
-        for seed in args.seeds:
-            found[f"{arm}/s{seed}"] = (out / "runs" / arm / f"s{seed}" / "model.onnx", [])
+    for arm, seed in done_runs(out, args):
+        found[f"{arm}/s{seed}"] = (out / "runs" / arm / f"s{seed}" / "model.onnx", [])
     return found
 
 
@@ -287,8 +296,10 @@ def summarise(evals: Dict[str, Dict[str, Any]], args) -> Dict[str, Any]:
     arms: Dict[str, Any] = {
         k: {"mean": runs[k], "spread": [0.0] * len(METRICS)} for k in ("default", "default_rofe")
     }
-    for arm in ARMS:
-        rows = [runs[f"{arm}/s{s}"] for s in args.seeds]
+    arms_done = sorted({a for a, _ in done_runs(Path(args.out), args)}, key=ARMS.index)
+    seeds_of = {a: [s for b, s in done_runs(Path(args.out), args) if b == a] for a in arms_done}
+    for arm in arms_done:
+        rows = [runs[f"{arm}/s{s}"] for s in seeds_of[arm]]
         mean, spread = [], []
         for k in range(len(METRICS)):
             vals = [r[k] for r in rows if r[k] is not None]
@@ -296,7 +307,7 @@ def summarise(evals: Dict[str, Dict[str, Any]], args) -> Dict[str, Any]:
             spread.append((max(vals) - min(vals)) / 2 if len(vals) > 1 else 0.0)
         arms[arm] = {"mean": mean, "spread": spread}
     base_f1 = runs["default"][0]
-    gains = {arm: [runs[f"{arm}/s{s}"][0] - base_f1 for s in args.seeds] for arm in ARMS}
+    gains = {arm: [runs[f"{arm}/s{s}"][0] - base_f1 for s in seeds_of[arm]] for arm in arms_done}
     return {"runs": runs, "arms": arms, "f1_gain_per_seed": gains}
 
 
@@ -337,7 +348,7 @@ def write_doc(path: Path, out: Path, data: Dict[str, Any], summary: Dict[str, An
     ]
     for n, r in summary["runs"].items():
         lines.append(f"| {n} | " + " | ".join(_f(v) for v in r) + " |")
-    lines += ["", f"## Per arm (mean ± half the range over seeds {list(args.seeds)})", ""]
+    lines += ["", "## Per arm (mean ± half the range over its seeds)", ""]
     lines += ["| arm | " + " | ".join(names) + " |", "|---" * (len(names) + 1) + "|"]
     for arm, d in summary["arms"].items():
         cells = [f"{_f(m)} ± {_f(s)}" if arm in ARMS else _f(m) for m, s in zip(d["mean"], d["spread"])]
@@ -361,6 +372,13 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=700, help="fine-tuning steps per run")
     p.add_argument("--lr", type=float, default=None, help="fine-tuning learning rate (default: finetune's)")
     p.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    p.add_argument(
+        "--arms",
+        nargs="+",
+        choices=ARMS,
+        default=list(ARMS[:2]),
+        help="arms to train (all finished are reported)",
+    )
     p.add_argument("--scenes", type=int, default=12, help="held-out images of the domain")
     p.add_argument("--base", default="default", help="--from of the fine-tuning runs")
     p.add_argument("--parallel", type=int, default=2, help="processes at a time")
@@ -375,8 +393,7 @@ def main(argv=None) -> int:
     stage_finetune(out, args)
     minutes = {
         str(out / "runs" / a / f"s{s}"): 60 * float((out / "runs" / a / f"s{s}" / "minutes.txt").read_text())
-        for a in ARMS
-        for s in args.seeds
+        for a, s in done_runs(out, args)
     }
     if args.stop_after == "finetune":
         return 0

@@ -144,7 +144,7 @@ class _MlsbrnAlgorithm(QgsProcessingAlgorithm):
 
     def _model_file(self, parameters: Dict[str, Any], context: QgsProcessingContext) -> Optional[str]:
         """The model file of parameter ``MODEL`` (None: empty, the embedded default), or a clear error."""
-        model = self.parameterAsFile(parameters, "MODEL", context) or None
+        model = self.parameterAsFile(parameters, self.MODEL, context) or None
         if model is not None and not os.path.isfile(model):
             raise _error(f"Model file {model} does not exist; choose an .onnx file or leave Model empty")
         return model

@@ -102,8 +102,12 @@ def test_the_plugin_builds_its_parameters_and_dialog_from_the_table():
         for name in handlers:
             assert kinds <= _kinds_handled(_function(tree, name)), (name, kinds)
     by_name = {o.name for o in frontend.RECONSTRUCT_OPTIONS if o.kind in ("file", "raster")}
-    prepare = ast.unparse(_function(alg, "prepareAlgorithm"))
-    assert all(f"self.{name}" in prepare for name in by_name), by_name
+    recon = next(n for n in ast.walk(alg) if isinstance(n, ast.ClassDef) and n.name == "ReconstructAlgorithm")
+    prepare = ast.unparse(_function(recon, "prepareAlgorithm"))
+    if "self._model_file(" in prepare:  # the algorithms' shared resolution of the model parameter
+        prepare += ast.unparse(_function(alg, "_model_file"))
+    missing = {name for name in by_name if f"self.{name}" not in prepare}
+    assert not missing, missing
 
 
 def test_reconstruct_keywords_build_the_record_and_typos_are_named():

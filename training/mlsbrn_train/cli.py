@@ -127,6 +127,7 @@ def _cmd_finetune(args) -> int:
         evaluate=not args.no_eval,
         overwrite=args.overwrite,
         progress=not args.quiet,
+        train_only=args.train_only,
     )
     print(res.table())
     print(
@@ -306,6 +307,13 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--batch-size", type=int, default=None, help="tiles per step (default: the base's)")
     f.add_argument("--seed", type=int, default=0)
     f.add_argument("--export-tile-size", type=int, default=None, help="input side of model.onnx, px")
+    f.add_argument(
+        "--train-only",
+        nargs="+",
+        default=(),
+        metavar="PREFIX",
+        help="train only these modules (e.g. roi_heads.rofe_head), the rest stays the base's",
+    )
     f.add_argument("--no-eval", action="store_true", help="skip the validation metrics before and after")
     f.add_argument("--overwrite", action="store_true", help="replace RUN/model.onnx")
     f.add_argument("--quiet", action="store_true", help="no progress bar")

@@ -335,6 +335,7 @@ def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, *
     cfg.data.num_workers = 0
     cfg.data.augment.sensor = SensorConfig()  # the user's own imagery: no domain randomisation toward it
     cfg.train_only, cfg.loss_terms = (), ()  # a base's last stage may have trained one head only
+    cfg.train_only = tuple(opts.get("train_only") or ())
     s = cfg.schedule
     s.steps = int(steps)
     s.lr = float(opts.get("lr") or 0.002)
@@ -362,6 +363,7 @@ def finetune(
     evaluate: bool = True,
     overwrite: bool = False,
     progress: bool = True,
+    train_only: Sequence[str] = (),
 ) -> FinetuneResult:
     """Fine-tune ``base`` on a ``mlsbrn prepare`` dataset into ``out`` and export ``out/model.onnx``.
 
@@ -375,6 +377,9 @@ def finetune(
             ONNX file, else the dataset's tile). The export keeps the base's defaults and weight storage
             (:func:`base_export_settings`), except that a dataset without X^OH tiles makes ``rofe`` the
             footprint source (the only footprint head such labels train).
+        train_only: module prefixes that train (e.g. ``roi_heads.rofe_head``); the rest stays the base's
+            (default: every part). With footprints only (X^N) just the ROFE head is supervised, and training
+            the shared trunk through it alone moves the detector that nothing else holds in place.
         evaluate: measure the base and the result on the dataset's ``val.json`` (the checkpoints through the
             core's pipeline, :func:`mlsbrn_train.evaluate.evaluate_model`, score >= 0.4).
 
@@ -411,7 +416,9 @@ def finetune(
         "step": st.step,
         "spec": str(base),
     }
-    cfg = finetune_config(base_cfg, ds, meta, steps, lr=lr, batch_size=batch_size, seed=seed)
+    cfg = finetune_config(
+        base_cfg, ds, meta, steps, lr=lr, batch_size=batch_size, seed=seed, train_only=train_only
+    )
     cfg.init_from = str(ckpt_in)
     val = ds / "val.json"
     has_val = val.is_file() and bool(json.loads(val.read_text()).get("images"))
@@ -464,6 +471,7 @@ def finetune(
             "lr": cfg.schedule.lr,
             "batch_size": cfg.schedule.batch_size,
             "seed": seed,
+            "train_only": list(train_only),
             "evaluate": bool(evaluate),
             "device": device,
         },
