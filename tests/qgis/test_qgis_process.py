@@ -93,6 +93,21 @@ def test_qgis_process_runs_the_reconstruction(profile, scene, tmp_path):
     assert layer.crs().authid() == scene.crs
 
 
+def test_qgis_process_prepares_a_training_dataset(profile, scene, tmp_path):
+    out = tmp_path / "dataset"
+    proc = _qgis_process(
+        profile, "--json", "run", "mlsbrn:prepare", "--",
+        f"INPUT={scene.image}", f"FOOTPRINTS={scene.truth}", "HEIGHT_FIELD=height_m", "VAL_FRACTION=0",
+        f"MODEL={scene.model}", f"OUTPUT={out}",
+    )  # fmt: skip
+    assert proc.returncode == 0, (proc.stdout[-2000:], proc.stderr[-2000:])
+    report = json.loads(proc.stdout[proc.stdout.index("{") :])
+    assert report["results"]["OUTPUT"] == str(out)
+    assert f"wrote {out}: 1 tiles of 256 px" in proc.stdout, proc.stdout[-2000:]  # the summary line
+    meta = json.loads((out / "dataset.json").read_text())
+    assert meta["building_levels"]["H"] == scene.n_buildings  # heights, no view angles in this image
+
+
 def test_qgis_process_progress_is_readable(profile, scene, tmp_path):
     from oracle import tile_repeated
 
