@@ -41,25 +41,10 @@ def render_block(size: int, seed: int = 1):
 
 
 def write_tif(path: Path, img: np.ndarray, crs, transform, tags) -> Path:
-    import rasterio
+    from mlsbrn_geo.raster import write_rgb_geotiff
 
-    prof = dict(
-        driver="GTiff",
-        width=img.shape[2],
-        height=img.shape[1],
-        count=3,
-        dtype="uint8",
-        crs=crs,
-        transform=transform,
-        tiled=True,
-        blockxsize=256,
-        blockysize=256,
-        compress="deflate",
-    )
-    with rasterio.open(path, "w", **prof) as ds:
-        ds.write(img)
-        ds.update_tags(**tags)
-    return path
+    opts = dict(tiled=True, blockxsize=256, blockysize=256, compress="deflate")
+    return write_rgb_geotiff(path, img, crs, transform, tags=tags, **opts)
 
 
 def make_mosaic(size: int, work: Path) -> Path:

@@ -311,7 +311,7 @@ def summarise(evals: Dict[str, Dict[str, Any]], args) -> Dict[str, Any]:
     return {"runs": runs, "arms": arms, "f1_gain_per_seed": gains}
 
 
-def write_doc(path: Path, out: Path, data: Dict[str, Any], summary: Dict[str, Any], args, minutes) -> None:
+def write_doc(path: Path, data: Dict[str, Any], summary: Dict[str, Any], args, minutes) -> None:
     from mlsbrn_geo.io_atomic import atomic_path
 
     names = [m[0] for m in METRICS]
@@ -403,7 +403,7 @@ def main(argv=None) -> int:
     (out / "results.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(summary, indent=2))
     if args.doc:
-        write_doc(Path(args.doc), out, data, summary, args, minutes)
+        write_doc(Path(args.doc), data, summary, args, minutes)
         print(f"wrote {args.doc}")
     return 0
 

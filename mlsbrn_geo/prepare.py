@@ -59,7 +59,7 @@ from . import __version__
 from . import view as view_geometry
 from .errors import InputError, OutputError
 from .progress import CancelToken, ProgressCallback, check, report
-from .raster import RasterSource, sidecar_path
+from .raster import RasterSource, sidecar_path, write_rgb_geotiff
 from .tiling import TileJob, TilePlan, plan_tiles, required_overlap
 
 PathLike = Union[str, "os.PathLike[str]"]
@@ -559,24 +559,7 @@ def _val_split(jobs: List[TileJob], fraction: float, width: int, height: int) ->
 
 
 def _write_tile(path: Path, rgb: np.ndarray, crs: Any, transform: Affine) -> None:
-    import rasterio
-    from rasterio.enums import ColorInterp
-
-    data = np.clip(np.round(rgb), 0, 255).astype(np.uint8)
-    prof = dict(
-        driver="GTiff",
-        width=data.shape[2],
-        height=data.shape[1],
-        count=3,
-        dtype="uint8",
-        crs=crs,
-        transform=transform,
-        compress="deflate",
-        photometric="RGB",
-    )
-    with rasterio.open(path, "w", **prof) as dst:
-        dst.write(data)
-        dst.colorinterp = [ColorInterp.red, ColorInterp.green, ColorInterp.blue]
+    write_rgb_geotiff(path, rgb, crs, transform, compress="deflate")
 
 
 def _check_prepare_values(

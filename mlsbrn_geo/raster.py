@@ -527,3 +527,39 @@ def read_view_metadata(ds: rasterio.io.DatasetReader, path: PathLike) -> ViewMet
             if vm.off_nadir_deg is not None:
                 return vm
     return ViewMetadata()
+
+
+def write_rgb_geotiff(
+    path: Union[str, Path],
+    rgb: np.ndarray,
+    crs: Any,
+    transform: Affine,
+    tags: Optional[Dict[str, str]] = None,
+    **creation: Any,
+) -> Path:
+    """Write ``rgb`` ``[3, H, W]`` (0..255; rounded and clipped to uint8) as an RGB GeoTIFF at ``path``.
+
+    ``crs`` and ``transform`` (pixel -> map) georeference it, ``tags`` become dataset tags, ``creation``
+    are GDAL creation options (``compress="deflate"``, ``tiled=True``, ``blockxsize=256``, ...). Writes
+    in place: wrap it in :func:`mlsbrn_geo.io_atomic.atomic_path` for an all-or-nothing file.
+    """
+    data = np.asarray(rgb)
+    if data.dtype != np.uint8:
+        data = np.clip(np.round(data), 0, 255).astype(np.uint8)
+    profile = dict(
+        driver="GTiff",
+        width=data.shape[2],
+        height=data.shape[1],
+        count=3,
+        dtype="uint8",
+        crs=crs,
+        transform=transform,
+        photometric="RGB",
+        **creation,
+    )
+    with rasterio.open(path, "w", **profile) as dst:
+        dst.write(data)
+        dst.colorinterp = [ColorInterp.red, ColorInterp.green, ColorInterp.blue]
+        if tags:
+            dst.update_tags(**tags)
+    return Path(path)

@@ -17,6 +17,7 @@ from mlsbrn_train.finetune import (
     finetune,
     resolve_base,
 )
+from mlsbrn_train.onnx_weights import metadata_of
 from mlsbrn_train.train import train
 
 from mlsbrn_geo.api import DEFAULT_MODEL
@@ -89,7 +90,7 @@ def test_finetune_writes_model_with_base_and_dataset(prepared, capsys):
     assert code == 0
     assert "strict F1" in out and "before" in out and "after" in out and "wrote" in out
     proto = onnx.load(str(run / "model.onnx"))
-    meta = json.loads({p.key: p.value for p in proto.metadata_props}[METADATA_KEY])
+    meta = metadata_of(proto)
     tr = meta["training"]
     assert tr["kind"] == "finetune" and tr["checkpoint"] == "last.pt"
     assert tr["base_model"]["checkpoint"] == str(d / "base" / "last.pt") and tr["base_model"]["step"] == 2
@@ -205,9 +206,7 @@ def test_several_prepared_datasets_train_together(prepared, tmp_path, capsys):
         ]
     )
     assert code == 0
-    tr = json.loads(
-        {p.key: p.value for p in onnx.load(str(run / "model.onnx")).metadata_props}[METADATA_KEY]
-    )["training"]
+    tr = metadata_of(onnx.load(str(run / "model.onnx")))["training"]
     assert tr["dataset"]["sources"] == [str(d / "ds"), str(second)]
     assert tr["dataset"]["train_tiles"] == rep.train_tiles + rep2.train_tiles
     # datasets cut with another tiling cannot train together: one line naming the fix, nothing written
@@ -237,7 +236,7 @@ def test_finetuned_model_keeps_the_base_models_export_settings():
     """From the default ONNX: its tile, TTA, footprint source, threshold and int8/float16 storage."""
 
     proto = onnx.load(str(DEFAULT_MODEL), load_external_data=False)
-    meta = json.loads({p.key: p.value for p in proto.metadata_props}[METADATA_KEY])
+    meta = metadata_of(proto)
     got = base_export_settings("default")
     assert got["tile_size"] == meta["tile_size"] and got["tta"] == meta["tta"]
     assert got["footprint_source"] == meta["footprint_source"]
@@ -271,7 +270,7 @@ def test_a_quantised_base_gives_a_quantised_model_calibrated_on_the_dataset(prep
     res = finetune(
         d / "ds", tmp_path / "run", base=base, steps=1, batch_size=1, evaluate=False, progress=False
     )
-    meta = json.loads({p.key: p.value for p in onnx.load(res.model).metadata_props}[METADATA_KEY])
+    meta = metadata_of(onnx.load(res.model))
     q = meta["architecture"]["quantization"]
     assert meta["architecture"]["weights_dtype"].startswith("int8 QDQ")
     assert q["calibration"] == f"MinMax on {min(32, rep.train_tiles)} tiles given"

@@ -11,6 +11,7 @@ from mlsbrn_train.config import load_config, packaged_config
 from mlsbrn_train.export import export_model
 from mlsbrn_train.model.mlsbrn import build_model
 from mlsbrn_train.onnx_weights import checkpoint_from_onnx
+from train_fixtures import tiny_model_with_distinct_norms
 
 from mlsbrn_geo.api import DEFAULT_MODEL
 from mlsbrn_geo.errors import InputError
@@ -21,14 +22,7 @@ def tiny_export(tmp_path_factory):
     """A tiny GroupNorm model with non-trivial norm weights, exported with int8 conv kernels."""
     d = tmp_path_factory.mktemp("onnxw")
     cfg_path = packaged_config("tiny")
-    cfg = load_config(cfg_path)
-    torch.manual_seed(3)
-    model = build_model(cfg.model, gsd_m=cfg.data.gsd_m).eval()
-    with torch.no_grad():  # GroupNorm weights are 1 / 0 at init: make them distinct so a mix-up shows
-        for mod in model.modules():
-            if isinstance(mod, torch.nn.GroupNorm):
-                mod.weight.uniform_(0.5, 1.5)
-                mod.bias.uniform_(-0.3, 0.3)
+    model, cfg = tiny_model_with_distinct_norms(3)
     path = d / "tiny.onnx"
     export_model(model, cfg, path, int8_conv_weights=True)
     return d, cfg_path, model, path

@@ -11,9 +11,9 @@ import pytest
 import torch
 from mlsbrn_train.config import load_config, packaged_config
 from mlsbrn_train.export import export_model
-from mlsbrn_train.model.mlsbrn import build_model
 from mlsbrn_train.onnx_weights import checkpoint_from_onnx
 from mlsbrn_train.quantize import WEIGHTS_DTYPE, calibration_tiles
+from train_fixtures import tiny_model_with_distinct_norms
 
 from mlsbrn_geo.contract import METADATA_KEY
 from mlsbrn_geo.errors import InputError
@@ -24,14 +24,7 @@ def tiny(tmp_path_factory):
     """A tiny GroupNorm model with distinct norm weights, exported float32 and statically quantised."""
     d = tmp_path_factory.mktemp("quant")
     cfg_path = packaged_config("tiny")
-    cfg = load_config(cfg_path)
-    torch.manual_seed(5)
-    model = build_model(cfg.model, gsd_m=cfg.data.gsd_m).eval()
-    with torch.no_grad():
-        for mod in model.modules():
-            if isinstance(mod, torch.nn.GroupNorm):
-                mod.weight.uniform_(0.5, 1.5)
-                mod.bias.uniform_(-0.3, 0.3)
+    model, cfg = tiny_model_with_distinct_norms(5)
     export_model(model, cfg, d / "f32.onnx")
     export_model(model, cfg, d / "q8.onnx", int8_activations=True, calibration_tiles=4)
     return d, cfg_path, model

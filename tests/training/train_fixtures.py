@@ -143,3 +143,21 @@ def write_bonai(tmp_path, samples, name="ann.json", with_gsd=True, nan_height_fi
         json.dumps({"images": images, "annotations": anns, "categories": [{"id": 1, "name": "building"}]})
     )
     return p
+
+
+def tiny_model_with_distinct_norms(seed: int):
+    """The packaged ``tiny`` config's network (eval mode), its GroupNorm weights drawn from U(0.5, 1.5) and
+    biases from U(-0.3, 0.3) (1 / 0 at init), so that a norm mixed up with another shows; and its config."""
+    import torch
+    from mlsbrn_train.config import load_config, packaged_config
+    from mlsbrn_train.model.mlsbrn import build_model
+
+    cfg = load_config(packaged_config("tiny"))
+    torch.manual_seed(seed)
+    model = build_model(cfg.model, gsd_m=cfg.data.gsd_m).eval()
+    with torch.no_grad():
+        for mod in model.modules():
+            if isinstance(mod, torch.nn.GroupNorm):
+                mod.weight.uniform_(0.5, 1.5)
+                mod.bias.uniform_(-0.3, 0.3)
+    return model, cfg

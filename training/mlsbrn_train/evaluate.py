@@ -75,23 +75,14 @@ def load_predictor(
 def write_tile_geotiff(image: np.ndarray, gsd_m: float, path: PathLike) -> Any:
     """Write an RGB ``[H, W, 3]`` uint8 tile as a GeoTIFF whose pixels are ``gsd_m`` metres (north up,
     :data:`TILE_CRS`); returns its affine transform (pixel -> map)."""
-    import rasterio
     from affine import Affine
 
+    from mlsbrn_geo.raster import write_rgb_geotiff
+
     transform = Affine(float(gsd_m), 0.0, 500000.0, 0.0, -float(gsd_m), 5000000.0)  # origin: top-left corner
-    img = np.asarray(image)[..., :3]
-    profile = dict(
-        driver="GTiff",
-        height=img.shape[0],
-        width=img.shape[1],
-        count=3,
-        dtype="uint8",
-        crs=TILE_CRS,
-        transform=transform,
-    )
+    img = np.asarray(image)[..., :3].astype(np.uint8)
     with atomic_path(Path(path), overwrite=True) as tmp:
-        with rasterio.open(tmp, "w", **profile) as dst:
-            dst.write(np.moveaxis(img.astype(np.uint8), -1, 0))
+        write_rgb_geotiff(tmp, np.moveaxis(img, -1, 0), TILE_CRS, transform)
     return transform
 
 

@@ -116,10 +116,8 @@ def quantize_model(
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
-    from mlsbrn_geo.contract import METADATA_KEY, ModelMetadata
+    from mlsbrn_geo.contract import INPUT_NAME, METADATA_KEY, ModelMetadata
 
-    src = onnx.load(str(float_model), load_external_data=False)
-    input_name = src.graph.input[0].name
     root = logging.getLogger()
     level = root.level
     root.setLevel(logging.ERROR)  # the quantiser logs advice (pre-processing, shared biases) as warnings
@@ -129,7 +127,7 @@ def quantize_model(
             quantize_static(
                 str(float_model),
                 str(q_path),
-                _Reader(input_name, tiles),
+                _Reader(INPUT_NAME, tiles),
                 quant_format=QuantFormat.QDQ,
                 op_types_to_quantize=["Conv"],
                 per_channel=True,
