@@ -47,7 +47,7 @@ HERE = Path(__file__).resolve().parent
 #: The target domain: generator settings outside the default's training ranges.
 DOMAIN = {"gsd_m": 0.3, "size": 768, "bands": "pan", "dtype": "uint16", "off_nadir": (40.0, 45.0)}
 TRAIN_FIRST_SEED = 700_000
-ARMS = ("xn", "xn_xh", "xn_rofe")
+ARMS = ("xn", "xn_xh", "xn_rofe", "xn_img")
 #: Extra ``finetune`` arguments per arm (``xn_rofe``: X^N only, and only the head X^N supervises trains).
 ARM_ARGS = {"xn_rofe": ["--train-only", "roi_heads.rofe_head"]}
 ARM_LABEL = {
@@ -56,6 +56,7 @@ ARM_LABEL = {
     "xn": "fine-tuned, X^N only",
     "xn_xh": "fine-tuned, X^N + X^H",
     "xn_rofe": "fine-tuned, X^N only, ROFE head only",
+    "xn_img": "fine-tuned, X^N only, roofs found in the image (pseudo X^OH)",
 }
 
 
@@ -105,12 +106,13 @@ def make_image(i: int, out: str, with_heights: bool) -> str:
 
 
 def prepare_image(folder: str, out: str, with_heights: bool) -> Dict[str, Any]:
-    """``mlsbrn prepare`` of one image: X^N always, X^H too when its layer has heights."""
+    """``mlsbrn prepare`` of one image: X^N always, X^N with ``--offsets-from-image`` (``I``), and X^H
+    too when its layer has heights."""
     from mlsbrn_geo.prepare import prepare_dataset
 
     f = Path(folder)
     done: Dict[str, Any] = {}
-    todo = [("N", None)] + ([("H", "height")] if with_heights else [])
+    todo = [("N", None), ("I", None)] + ([("H", "height")] if with_heights else [])
     for level, field in todo:
         ds = Path(out) / "datasets" / level / f.name
         if not (ds / "dataset.json").is_file():
@@ -121,6 +123,7 @@ def prepare_image(folder: str, out: str, with_heights: bool) -> Dict[str, Any]:
                 ds,
                 height_field=field,
                 use_view=False,
+                offsets_from_image=level == "I",
                 val_fraction=0.0,
             )
         done[level] = json.loads((ds / "dataset.json").read_text())
@@ -140,20 +143,27 @@ def stage_data(out: Path, n: int, share: float, parallel: int) -> Dict[str, Any]
     with _pool(parallel) as ex:
         reports = list(ex.map(prepare_image, folders, [str(out)] * n, [i in with_h for i in range(n)]))
     t2 = time.perf_counter()
-    levels: Dict[str, Dict[str, int]] = {"xn": {}, "xn_xh": {}}
-    tiles = {"xn": 0, "xn_xh": 0}
+    levels: Dict[str, Dict[str, int]] = {"xn": {}, "xn_xh": {}, "xn_img": {}}
+    tiles = {"xn": 0, "xn_xh": 0, "xn_img": 0}
+    search = {"searched": 0, "placed": 0, "ignored": 0}
     for i, rep in enumerate(reports):
-        for arm, level in (("xn", "N"), ("xn_xh", "H" if i in with_h else "N")):
+        for k in search:
+            search[k] += int((rep["I"].get("offsets_from_image") or {}).get(k, 0))
+        for arm, level in (("xn", "N"), ("xn_xh", "H" if i in with_h else "N"), ("xn_img", "I")):
             r = rep[level]
             tiles[arm] += int(r["train_tiles"])
             for k, v in (r.get("tile_levels") or {}).get("train", {}).items():
                 levels[arm][k] = levels[arm].get(k, 0) + int(v)
-    print(f"data: {n} images in {t1 - t0:.0f} s, prepared in {t2 - t1:.0f} s; tiles {tiles}; levels {levels}")
+    print(
+        f"data: {n} images in {t1 - t0:.0f} s, prepared in {t2 - t1:.0f} s; tiles {tiles}; levels {levels}; "
+        f"roof search {search}"
+    )
     return {
         "images": n,
         "heights_images": sorted(with_h),
         "train_tiles": tiles,
         "tile_levels": levels,
+        "roof_search": search,
         "render_s": round(t1 - t0, 1),
         "prepare_s": round(t2 - t1, 1),
     }
@@ -168,10 +178,13 @@ def done_runs(out: Path, args) -> List[tuple]:
 
 def arm_datasets(out: Path, arm: str, n: int, share: float) -> List[str]:
     with_h = set(heights_images(n, share))
-    return [
-        str(out / "datasets" / ("H" if arm == "xn_xh" and i in with_h else "N") / f"{i:03d}")
-        for i in range(n)
-    ]
+
+    def level(i: int) -> str:
+        if arm == "xn_img":
+            return "I"
+        return "H" if arm == "xn_xh" and i in with_h else "N"
+
+    return [str(out / "datasets" / level(i) / f"{i:03d}") for i in range(n)]
 
 
 def finetune_cmd(out: Path, arm: str, seed: int, args) -> List[str]:

@@ -17,6 +17,11 @@ Supervision level per building (MLS-BRN section 3.3; ``../shared/reference/mlsbr
   polygon of ``roofs`` (the roof's centroid minus the footprint's), or from the height and the image's
   view angles (metadata: sidecar, tags, IMD, DIMAP) by eq. (1), the roof then being the footprint moved
   by the offset. A matched roof without a height gets the height the offset and the view imply.
+  With ``offsets_from_image``, a footprint with neither gets the offset found in the image itself
+  (:mod:`mlsbrn_geo.roof_search`: the outline moved along the view onto the roof's edges) and the height
+  it implies: pseudo-X^OH labels from a footprint layer alone. A footprint whose roof the search cannot
+  place is written as an ignore region (``ignore_flag: 1``, its ``bbox`` the box the roof could lie in):
+  the trainer neither rewards nor penalises detections there.
 * ``H`` (X^H): a height (``height_field`` in metres, or ``levels_field`` x ``storey_m``), no offset.
 * ``N`` (X^N): the footprint alone.
 
@@ -55,7 +60,7 @@ from shapely import affinity
 from shapely.geometry import MultiPolygon, Polygon, box
 from shapely.geometry.base import BaseGeometry
 
-from . import __version__
+from . import __version__, roof_search
 from . import view as view_geometry
 from .errors import InputError, OutputError
 from .progress import CancelToken, ProgressCallback, check, report
@@ -83,7 +88,9 @@ class BuildingRecord:
         height_m: metres, or ``None``.
         offset_src_px: roof - footprint ``(dx, dy)`` in source pixels, or ``None``.
         roof: roof polygon in source pixels (from the roof layer, or the footprint moved by the offset).
-        offset_source: ``"roofs"``, ``"view"`` or ``None``.
+        offset_source: ``"roofs"``, ``"view"``, ``"image"`` or ``None``.
+        ignore_box_src_px: for a footprint whose roof the image search could not place, the box
+            ``(x0, y0, x1, y1)`` (source px) the roof could lie in; the building is an ignore region.
     """
 
     fid: int
@@ -92,9 +99,12 @@ class BuildingRecord:
     offset_src_px: Optional[Tuple[float, float]] = None
     roof: Optional[Polygon] = None
     offset_source: Optional[str] = None
+    ignore_box_src_px: Optional[Tuple[float, float, float, float]] = None
 
     @property
     def level(self) -> str:
+        if self.ignore_box_src_px is not None:
+            return "ignored"
         if self.offset_src_px is not None and self.height_m is not None:
             return "OH"
         return "H" if self.height_m is not None else "N"
@@ -125,6 +135,7 @@ class PrepareReport:
     outside_image: int
     roofs_matched: int = 0
     roofs_unmatched: int = 0
+    offsets_from_image: Optional[Dict[str, int]] = None
     building_levels: Dict[str, int] = field(default_factory=dict)
     tile_levels: Dict[str, Dict[str, int]] = field(default_factory=dict)
     view: Optional[Dict[str, Any]] = None
@@ -143,6 +154,16 @@ class PrepareReport:
             f"{self.buildings} buildings ({self.truncated} truncated at tile edges); building levels: {lv}; "
             f"tile levels {tl}; {self.repaired} geometries repaired, {self.skipped_invalid} invalid and "
             f"{self.skipped_not_polygon} non-polygon features skipped, {self.outside_image} outside the image"
+            + self._search_summary()
+        )
+
+    def _search_summary(self) -> str:
+        o = self.offsets_from_image
+        if not o:
+            return ""
+        return (
+            f"; roofs found in the image for {o['placed']} of {o['searched']} footprints without an "
+            f"offset ({o['ignored']} written as ignore regions)"
         )
 
 
@@ -441,6 +462,8 @@ def _annotation(
         return None
     truncated = cut.area < full.area * TRUNCATED_SHARE
     fflat = _flat(foot.exterior.coords)
+    if b.ignore_box_src_px is not None:
+        return _ignore_annotation(b, job, ann_id, image_id, clip, foot, fflat, bool(truncated))
     ann: Dict[str, Any] = {
         "id": ann_id,
         "image_id": image_id,
@@ -487,8 +510,33 @@ def _annotation(
     return ann
 
 
+def _ignore_annotation(
+    b: BuildingRecord, job: TileJob, ann_id: int, image_id: int, clip: Polygon, foot: Polygon,
+    fflat: List[float], truncated: bool,
+) -> Dict[str, Any]:  # fmt: skip
+    """An ignore region: a footprint whose roof could not be placed; ``bbox`` the box, clipped to the
+    tile, where its roof may lie (the trainer ignores detections there)."""
+    region = _to_tile(box(*b.ignore_box_src_px), job).intersection(clip)  # type: ignore[misc]
+    return {
+        "id": ann_id,
+        "image_id": image_id,
+        "category_id": 1,
+        "segmentation": [fflat],
+        "footprint_mask": fflat,
+        "bbox": _xywh(region if not region.is_empty else foot),
+        "footprint_bbox": _xywh(foot),
+        "area": round(float(foot.area), 3),
+        "iscrowd": 0,
+        "ignore_flag": 1,
+        "truncated": truncated,
+        "source_fid": int(b.fid),
+        "supervision_level": "ignored",
+    }
+
+
 def _image_level(anns: Sequence[Dict[str, Any]]) -> str:
-    """The level the trainer gives the image: the weakest of its annotations."""
+    """The level the trainer gives the image: the weakest of its annotations (ignore regions aside)."""
+    anns = [a for a in anns if not a.get("ignore_flag")]
     if not anns:
         return "OH"
     if all(a.get("offset") is not None for a in anns):
@@ -684,6 +732,7 @@ class _Buildings:
     warnings: List[str]
     roofs_matched: int = 0
     roofs_unmatched: int = 0
+    image_search: Optional[Dict[str, int]] = None
 
 
 def _read_buildings(
@@ -694,13 +743,23 @@ def _read_buildings(
     height_spec: Tuple[Optional[str], Optional[str], float],
     roof_spec: Tuple[Optional[PathLike], Optional[str]],
     use_view: bool,
+    offsets_from_image: bool = False,
+    progress: Optional[ProgressCallback] = None,
+    cancel: Optional[CancelToken] = None,
 ) -> _Buildings:
     """Footprints (source pixels) with heights (``height_spec``: height field, levels field, storey
-    metres) and offsets from the roof layer (``roof_spec``: file, layer) or the image's view."""
+    metres) and offsets from the roof layer (``roof_spec``: file, layer), the image's view, and with
+    ``offsets_from_image`` the image itself."""
     gdf, label = read_layer(footprints, layer)
     heights, height_source, warnings = _heights(gdf, label, *height_spec)
     clean, records, outside = _building_records(gdf, label, heights, src, image)
     view = src.view_metadata()
+    if offsets_from_image and not view.complete:
+        raise InputError(
+            f"--offsets-from-image needs the view angles of {image} (off-nadir and sensor azimuth or "
+            "offset angle) and none were found; add IMAGE.view.json with off_nadir_deg and "
+            "sensor_azimuth_deg, or keep the image's IMD / DIMAP metadata beside it"
+        )
     found = _Buildings(label, len(gdf), clean, records, outside, view, height_source, warnings)
     roofs, roofs_layer = roof_spec
     if roofs is not None:
@@ -709,6 +768,8 @@ def _read_buildings(
         )
     if use_view and view.complete:
         _offsets_from_view(records, src, view)
+    if offsets_from_image:
+        found.image_search = _offsets_from_image(records, src, view, progress, cancel)
     elif heights is not None and not view.complete:
         warnings.append(
             "the image has no view angles (IMAGE.view.json, tags, IMD or DIMAP): buildings with heights "
@@ -741,6 +802,7 @@ def _report(
         outside_image=found.outside,
         roofs_matched=found.roofs_matched,
         roofs_unmatched=found.roofs_unmatched,
+        offsets_from_image=found.image_search,
         building_levels={k: sum(r.level == k for r in records) for k in LEVELS},
         tile_levels=rep["tile_levels"],
         view=asdict(found.view) if found.view.complete else None,
@@ -778,6 +840,7 @@ def prepare_dataset(
     overlap_px: Optional[int] = None,
     bands: Optional[Sequence[int]] = None,
     use_view: bool = True,
+    offsets_from_image: bool = False,
     overwrite: bool = False,
     progress: Optional[ProgressCallback] = None,
     cancel: Optional[CancelToken] = None,
@@ -798,6 +861,9 @@ def prepare_dataset(
             (model px) override them.
         bands: 1-based band numbers as in ``reconstruct``.
         use_view: derive offsets from heights and the image's view angles (X^OH) when these are known.
+        offsets_from_image: find the roof of every footprint that has no offset yet in the image itself,
+            along the view (:mod:`mlsbrn_geo.roof_search`; needs the view angles): pseudo-X^OH labels
+            with the implied heights; footprints whose roof cannot be placed become ignore regions.
         progress, cancel: called / checked once per tile.
 
     Returns a :class:`PrepareReport`. Nothing is left in ``out_dir`` unless the whole dataset is written.
@@ -817,6 +883,9 @@ def prepare_dataset(
             (height_field, levels_field, storey_m),
             (roofs, roofs_layer),
             use_view,
+            offsets_from_image,
+            progress,
+            cancel,
         )
         plan, jobs, members = _tiles_with_buildings(src, found.records, tile, overlap, gsd)
         train_ids, val_ids = _checked_split(jobs, val_fraction, src, tile)
@@ -895,21 +964,62 @@ def _match_roofs(
     return len(best), unmatched
 
 
+def _offset_per_m(src: RasterSource, view) -> np.ndarray:
+    """Roof - footprint ``(dx, dy)`` source px for 1 m of height, from the image's view angles (eq. 1)."""
+    if view.sensor_azimuth_deg is not None:
+        v = view_geometry.offset_from_view(
+            1.0, view.off_nadir_deg, view.sensor_azimuth_deg, src.metric_transform
+        )
+    else:
+        v = view_geometry.offset_from_height(1.0, src.gsd_m, view.off_nadir_deg, view.offset_angle_deg)
+    return np.asarray(v, np.float64).reshape(2)
+
+
 def _offsets_from_view(records: List[BuildingRecord], src: RasterSource, view) -> None:
     """Offsets (source px) of buildings with a height and no roof, from the image's view angles (eq. 1)."""
+    per_m = _offset_per_m(src, view)
     for r in records:
         if r.height_m is None or r.offset_src_px is not None:
             continue
-        if view.sensor_azimuth_deg is not None:
-            v = view_geometry.offset_from_view(
-                r.height_m, view.off_nadir_deg, view.sensor_azimuth_deg, src.metric_transform
-            )
-        else:
-            v = view_geometry.offset_from_height(
-                r.height_m, src.gsd_m, view.off_nadir_deg, view.offset_angle_deg
-            )
-        r.offset_src_px = (float(v[0]), float(v[1]))
+        r.offset_src_px = (float(per_m[0] * r.height_m), float(per_m[1] * r.height_m))
         r.offset_source = "view"
+
+
+#: Unplaced roofs are ignored over the footprint moved up to this quantile of the placed heights.
+IGNORE_HEIGHT_QUANTILE = 0.95
+
+
+def _offsets_from_image(
+    records: List[BuildingRecord],
+    src: RasterSource,
+    view,
+    progress: Optional[ProgressCallback],
+    cancel: Optional[CancelToken],
+) -> Dict[str, int]:
+    """Offsets of buildings that have none, found in the image (:func:`roof_search.search_roofs`), and
+    the heights they imply where the layer gives none. A footprint whose roof the search cannot place
+    becomes an ignore region: the footprint box moved over the heights placed roofs have."""
+    todo = [r for r in records if r.offset_src_px is None]
+    per_m = _offset_per_m(src, view)
+    if not float(np.hypot(*per_m)) > 1e-6:
+        raise InputError(
+            f"the image's off-nadir angle is {view.off_nadir_deg:g} deg: roofs are not displaced, so there "
+            "is no offset to find; leave out --offsets-from-image"
+        )
+    fits = roof_search.search_roofs(src, [r.footprint for r in todo], per_m, progress=progress, cancel=cancel)
+    placed = [f.height_m for f in fits if f.kept]
+    top = float(np.quantile(placed, IGNORE_HEIGHT_QUANTILE)) if placed else roof_search.HEIGHT_RANGE_M[1]
+    for r, f in zip(todo, fits):
+        if f.kept:
+            r.offset_src_px = f.offset_px
+            r.offset_source = "image"
+            if r.height_m is None:
+                r.height_m = round(f.height_m, 2)
+            continue
+        x0, y0, x1, y1 = r.footprint.bounds
+        dx, dy = per_m * top
+        r.ignore_box_src_px = (x0 + min(dx, 0.0), y0 + min(dy, 0.0), x1 + max(dx, 0.0), y1 + max(dy, 0.0))
+    return {"searched": len(todo), "placed": len(placed), "ignored": len(todo) - len(placed)}
 
 
 def _tile_view(view, src: RasterSource, job: TileJob) -> Dict[str, float]:

@@ -23,6 +23,7 @@ LABELS: Dict[str, str] = {
     "ROOFS": "Roof layer",
     "VAL_FRACTION": "Validation fraction",
     "USE_VIEW": "Derive offsets from view angles",
+    "OFFSETS_FROM_IMAGE": "Find roof offsets in the image",
     "MODEL": "Model whose tiling is used",
     "OUTPUT": "Dataset folder",
 }
@@ -40,6 +41,8 @@ _INSTEAD = (
         f"set '{LABELS['VAL_FRACTION']}' to 0, or use a model with smaller tiles or a larger area",
     ),
     (re.compile(r"pass --val-fraction 0"), f"set '{LABELS['VAL_FRACTION']}' to 0"),
+    (re.compile(r"leave out --offsets-from-image"), f"untick '{LABELS['OFFSETS_FROM_IMAGE']}'"),
+    (re.compile(r"--offsets-from-image"), f"'{LABELS['OFFSETS_FROM_IMAGE']}'"),
     (re.compile(r"a smaller --tile-size"), "a model with smaller tiles"),
     (re.compile(r" even with --overwrite"), ""),
     (re.compile(r"pass --overwrite to replace it"), f"choose another {_OUTPUT}"),
@@ -59,7 +62,7 @@ def prepare_kwargs(values: Mapping[str, Any]) -> Dict[str, Any]:
 
     ``values`` is keyed by the names of :data:`LABELS`: ``INPUT`` (image file), ``FOOTPRINTS`` and
     ``ROOFS`` (vector files), ``HEIGHT_FIELD`` / ``LEVELS_FIELD`` (field names; ``""``, ``None`` or a
-    missing key: none), ``STOREY_M`` (m), ``VAL_FRACTION``, ``USE_VIEW``, ``MODEL`` (file or empty:
+    missing key: none), ``STOREY_M`` (m), ``VAL_FRACTION``, ``USE_VIEW``, ``OFFSETS_FROM_IMAGE``, ``MODEL`` (file or empty:
     the embedded default model), ``OUTPUT`` (folder). A front end's output replaces an earlier dataset
     there (``overwrite``); the core still refuses any other non-empty folder. Values are checked by
     ``prepare_dataset`` itself.
@@ -74,6 +77,7 @@ def prepare_kwargs(values: Mapping[str, Any]) -> Dict[str, Any]:
         "roofs": _text(values, "ROOFS"),
         "val_fraction": float(values.get("VAL_FRACTION", VAL_FRACTION_DEFAULT)),
         "use_view": bool(values.get("USE_VIEW", True)),
+        "offsets_from_image": bool(values.get("OFFSETS_FROM_IMAGE", False)),
         "model": _text(values, "MODEL"),
         "overwrite": True,
     }

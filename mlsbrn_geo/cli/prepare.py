@@ -16,7 +16,7 @@ def add_parser(subparsers) -> None:
             "dataset for `mlsbrn-train finetune`: DATASET/images/*.tif, DATASET/train.json, DATASET/val.json, "
             "DATASET/dataset.json. Each building gets the supervision level its attributes support: "
             "footprint only (X^N), + height (X^H), + roof offset (X^OH: from --roofs, or from the height "
-            "and the image's view angles)."
+            "and the image's view angles, or with --offsets-from-image from the image itself)."
         ),
     )
     p.add_argument("image", metavar="IMAGE", help="any GDAL raster with a CRS and a geotransform")
@@ -43,6 +43,15 @@ def add_parser(subparsers) -> None:
         "--no-view-offsets",
         action="store_true",
         help="do not derive roof offsets from heights and the image's view angles (heights stay X^H)",
+    )
+    p.add_argument(
+        "--offsets-from-image",
+        action="store_true",
+        help=(
+            "find each roof in the image itself (the footprint moved along the view onto the roof's edges; "
+            "needs the image's view angles): footprints alone become X^OH with estimated offsets and "
+            "heights; footprints whose roof is not found become ignore regions"
+        ),
     )
     p.add_argument(
         "--val-fraction",
@@ -89,6 +98,7 @@ def run(args: argparse.Namespace) -> int:
             overlap_px=args.overlap,
             bands=_bands(args.bands),
             use_view=not args.no_view_offsets,
+            offsets_from_image=args.offsets_from_image,
             overwrite=args.overwrite,
             progress=bar,
         )

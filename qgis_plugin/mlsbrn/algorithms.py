@@ -490,6 +490,7 @@ class PrepareAlgorithm(_MlsbrnAlgorithm):
     ROOFS = "ROOFS"
     VAL_FRACTION = "VAL_FRACTION"
     USE_VIEW = "USE_VIEW"
+    OFFSETS_FROM_IMAGE = "OFFSETS_FROM_IMAGE"
     MODEL = "MODEL"
     OUTPUT = "OUTPUT"
 
@@ -510,6 +511,10 @@ class PrepareAlgorithm(_MlsbrnAlgorithm):
             "Fields hold numbers (text such as '3' counts; missing, other text or 0: no height).\n"
             "Validation fraction: the share of the tiles in a validation strip along the image's long "
             "axis (0 .. 0.5); training tiles overlapping it are left out.\n"
+            "Find roof offsets in the image: for footprints without an offset, the roof is found in the "
+            "image itself (the outline moved along the view onto the roof's edges; needs the image's "
+            "view angles), which gives footprint-only layers full labels with estimated heights; "
+            "footprints whose roof is not found are written as ignore regions.\n"
             "Model: the model whose tiling (tile size, GSD, overlap) is used; empty = the embedded "
             "default model.\n"
             "Dataset folder: a new or empty folder, or a dataset written earlier (it is replaced); "
@@ -556,6 +561,11 @@ class PrepareAlgorithm(_MlsbrnAlgorithm):
             QgsProcessingParameterBoolean(self.USE_VIEW, text(self.USE_VIEW), defaultValue=True)
         )
         self.addParameter(
+            QgsProcessingParameterBoolean(
+                self.OFFSETS_FROM_IMAGE, text(self.OFFSETS_FROM_IMAGE), defaultValue=False
+            )
+        )
+        self.addParameter(
             QgsProcessingParameterFile(self.MODEL, text(self.MODEL), extension="onnx", optional=True)
         )
         self.addParameter(QgsProcessingParameterFolderDestination(self.OUTPUT, text(self.OUTPUT)))
@@ -577,6 +587,7 @@ class PrepareAlgorithm(_MlsbrnAlgorithm):
             self.STOREY_M: self.parameterAsDouble(parameters, self.STOREY_M, context),
             self.VAL_FRACTION: self.parameterAsDouble(parameters, self.VAL_FRACTION, context),
             self.USE_VIEW: self.parameterAsBoolean(parameters, self.USE_VIEW, context),
+            self.OFFSETS_FROM_IMAGE: self.parameterAsBoolean(parameters, self.OFFSETS_FROM_IMAGE, context),
             self.MODEL: self._model_file(parameters, context),
         }
         for name in (self.HEIGHT_FIELD, self.LEVELS_FIELD):

@@ -15,13 +15,13 @@ def test_kwargs_from_front_end_values():
         {
             "INPUT": "/d/scene.tif", "FOOTPRINTS": "/d/f.gpkg", "OUTPUT": "/d/ds", "HEIGHT_FIELD": "",
             "LEVELS_FIELD": " building:levels ", "STOREY_M": 3.5, "ROOFS": None, "VAL_FRACTION": 0.2,
-            "USE_VIEW": False, "MODEL": "",
+            "USE_VIEW": False, "OFFSETS_FROM_IMAGE": True, "MODEL": "",
         }
     )  # fmt: skip
     assert kwargs == {
         "image": "/d/scene.tif", "footprints": "/d/f.gpkg", "out_dir": "/d/ds", "height_field": None,
         "levels_field": "building:levels", "storey_m": 3.5, "roofs": None, "val_fraction": 0.2,
-        "use_view": False, "model": None, "overwrite": True,
+        "use_view": False, "offsets_from_image": True, "model": None, "overwrite": True,
     }  # fmt: skip
     assert set(kwargs) <= set(inspect.signature(prepare_dataset).parameters)
 
@@ -29,7 +29,8 @@ def test_kwargs_from_front_end_values():
 def test_defaults_are_the_cores():
     params = inspect.signature(prepare_dataset).parameters
     kwargs = prepare_frontend.prepare_kwargs({"INPUT": "a.tif", "FOOTPRINTS": "b.gpkg", "OUTPUT": "c"})
-    for name in ("storey_m", "val_fraction", "use_view", "height_field", "levels_field", "roofs", "model"):
+    names = ("storey_m", "val_fraction", "use_view", "offsets_from_image", "height_field", "levels_field")
+    for name in names + ("roofs", "model"):
         assert kwargs[name] == params[name].default, name
     assert prepare_frontend.STOREY_M_DEFAULT == params["storey_m"].default
     assert prepare_frontend.VAL_FRACTION_DEFAULT == params["val_fraction"].default
@@ -57,6 +58,18 @@ def test_defaults_are_the_cores():
         (
             "/d/x exists and is not a folder; give a new folder name with -o",
             "/d/x exists and is not a folder; choose another 'Dataset folder'",
+        ),
+        (
+            "--offsets-from-image needs the view angles of /d/a.tif (off-nadir and sensor azimuth or "
+            "offset angle) and none were found; add IMAGE.view.json",
+            "'Find roof offsets in the image' needs the view angles of /d/a.tif (off-nadir and sensor "
+            "azimuth or offset angle) and none were found; add IMAGE.view.json",
+        ),
+        (
+            "the image's off-nadir angle is 0 deg: roofs are not displaced, so there is no offset to "
+            "find; leave out --offsets-from-image",
+            "the image's off-nadir angle is 0 deg: roofs are not displaced, so there is no offset to "
+            "find; untick 'Find roof offsets in the image'",
         ),
         (
             "levels field 'name' of /d/f.gpkg holds no numbers (first values ['a']); name another field",

@@ -92,7 +92,7 @@ def test_prepare_parameters(plugin):
     names = {p.name(): p for p in alg.parameterDefinitions()}
     assert list(names) == [
         "INPUT", "FOOTPRINTS", "HEIGHT_FIELD", "LEVELS_FIELD", "STOREY_M", "ROOFS", "VAL_FRACTION",
-        "USE_VIEW", "MODEL", "OUTPUT",
+        "USE_VIEW", "OFFSETS_FROM_IMAGE", "MODEL", "OUTPUT",
     ]  # fmt: skip
     assert names["INPUT"].type() == "raster" and names["FOOTPRINTS"].type() == "vector"
     for name in ("HEIGHT_FIELD", "LEVELS_FIELD"):
@@ -101,6 +101,7 @@ def test_prepare_parameters(plugin):
         assert names[name].flags() & names[name].FlagOptional, name
     assert names["STOREY_M"].defaultValue() == 3.0 and names["VAL_FRACTION"].defaultValue() == 0.1
     assert names["USE_VIEW"].defaultValue() is True
+    assert names["OFFSETS_FROM_IMAGE"].defaultValue() is False
     assert names["OUTPUT"].type() == "folderDestination"
     assert alg.flags() & alg.FlagCanCancel
 

@@ -221,3 +221,37 @@ def test_buildings_outside_the_tile_are_dropped():
     assert t["footprint_boxes"].shape[0] == 2
     w = t["footprint_boxes"][:, 2:] - t["footprint_boxes"][:, :2]
     assert bool((w >= 1).all())
+
+
+def test_coco_ignore_flag_becomes_an_ignore_region(tmp_path):
+    """Ignored / crowd annotations are not buildings but ignore regions (their ``building_bbox`` or
+    ``bbox``), and the image level comes from the other annotations; flips move the regions."""
+    import cv2
+    from mlsbrn_train.data.coco import CocoBuildings
+    from mlsbrn_train.data.transforms import hflip
+
+    img = np.full((64, 64, 3), 100, np.uint8)
+    cv2.imwrite(str(tmp_path / "a.png"), img)
+    foot = [10, 10, 30, 10, 30, 30, 10, 30]
+    anns = [
+        {"id": 1, "image_id": 1, "segmentation": [foot], "footprint_mask": foot, "roof_mask": foot,
+         "offset": [0.0, 0.0], "building_height": 5.0, "iscrowd": 0, "ignore_flag": 0},
+        {"id": 2, "image_id": 1, "segmentation": [foot], "footprint_mask": foot, "bbox": [40, 36, 20, 12],
+         "iscrowd": 0, "ignore_flag": 1},
+        {"id": 3, "image_id": 1, "segmentation": [foot], "bbox": [1, 1, 4, 4], "building_bbox": [0, 0, 8, 8],
+         "iscrowd": 1},
+    ]  # fmt: skip
+    doc = {"images": [{"id": 1, "file_name": "a.png", "width": 64, "height": 64}], "annotations": anns}
+    (tmp_path / "a.json").write_text(json.dumps(doc))
+    ds = CocoBuildings(tmp_path / "a.json", images=tmp_path)
+    s = ds[0]
+    assert len(s.buildings) == 1 and s.level == "OH" and ds.level(0) == "OH"
+    boxes = sorted(tuple(np.r_[r.min(0), r.max(0)]) for r in s.ignore_regions)
+    assert boxes == [(0.0, 0.0, 8.0, 8.0), (40.0, 36.0, 60.0, 48.0)]
+    flipped = hflip(s)
+    assert sorted(tuple(np.r_[r.min(0), r.max(0)]) for r in flipped.ignore_regions)[0] == (
+        4.0,
+        36.0,
+        24.0,
+        48.0,
+    )

@@ -291,3 +291,63 @@ def test_loss_weights_apply_once_per_term():
     assert set(one) == set(default) == set(LOSS_TERMS)
     for term, v in default.items():
         torch.testing.assert_close(v, LossWeights().weight_of(term) * one[term])
+
+
+def test_ignore_regions_mark_background_anchors_and_proposals_ignored():
+    """Background anchors / proposals lying mostly inside an ignore box get label -1 (neither positive
+    nor negative); ones matching a building, or outside, keep their labels."""
+    model = build_model(ModelConfig(**TINY)).train()
+    building = torch.tensor([[10.0, 10.0, 40.0, 40.0]])
+    region = torch.tensor([[60.0, 60.0, 120.0, 120.0]])
+    boxes = torch.tensor(
+        [
+            [10.0, 10.0, 40.0, 40.0],
+            [70.0, 70.0, 90.0, 90.0],
+            [100.0, 100.0, 140.0, 140.0],
+            [150.0, 10.0, 170.0, 30.0],
+        ]
+    )
+    target = {"boxes": building, "labels": torch.ones(1, dtype=torch.int64), "rpn_on": torch.tensor(1.0)}
+    labels, _ = model.rpn.assign_targets_to_anchors([boxes], [{**target, "ignore_boxes": region}])
+    assert labels[0].tolist() == [1.0, -1.0, 0.0, 0.0]  # the third lies a quarter inside: still negative
+    plain, _ = model.rpn.assign_targets_to_anchors([boxes], [target])
+    assert plain[0].tolist() == [1.0, 0.0, 0.0, 0.0]
+    model.roi_heads._ignore_boxes = [region]
+    _, lab = model.roi_heads.assign_targets_to_proposals(
+        [boxes], [building], [torch.ones(1, dtype=torch.int64)]
+    )
+    assert lab[0].tolist() == [1, -1, 0, 0]
+    model.roi_heads._ignore_boxes = None
+    _, lab = model.roi_heads.assign_targets_to_proposals(
+        [boxes], [building], [torch.ones(1, dtype=torch.int64)]
+    )
+    assert lab[0].tolist() == [1, 0, 0, 0]
+
+
+def test_a_batch_with_ignore_regions_trains_and_keeps_the_regions_per_image():
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**TINY)).train()
+    a = toy_sample(0, size=96, n=2, side=(20, 30))
+    b = toy_sample(1, size=96, n=2, side=(20, 30))
+    region = np.array([[50.0, 50.0], [90.0, 50.0], [90.0, 90.0], [50.0, 90.0]])
+    a = a.copy(ignore_regions=[region, region + 200.0])  # the second lies off the tile: dropped
+    ta, tb = to_targets(a)[1], to_targets(b)[1]
+    assert ta["ignore_boxes"].tolist() == [[50.0, 50.0, 90.0, 90.0]] and tb["ignore_boxes"].shape == (0, 4)
+    for level in ("OH", "H", "N"):
+        losses = model(*collate([to_targets(with_level(s, level)) for s in (a, b)]))
+        total = sum(losses.values())
+        assert torch.isfinite(total)
+        total.backward()
+    assert model.roi_heads._ignore_boxes is None
+
+
+def test_ignore_boxes_survive_degenerate_pseudo_box_filtering():
+    """The per-building filter of :func:`levels.detection_targets` leaves ``ignore_boxes`` alone even when
+    they happen to be as many as the buildings."""
+    s = toy_sample(0, size=96, n=2, side=(20, 30))
+    region = np.array([[50.0, 50.0], [90.0, 50.0], [90.0, 90.0], [50.0, 90.0]])
+    _, t = to_targets(s.copy(ignore_regions=[region, region - 40.0]))
+    t["footprint_boxes"][1] = torch.tensor([5.0, 5.0, 5.0, 5.0])  # degenerate: dropped
+    t["level"] = torch.tensor(lv.LEVEL_INDEX["N"])
+    out = lv.detection_targets([t], None, None, (96, 96), (1.2, 2.0))[0]
+    assert out["boxes"].shape[0] == 1 and out["ignore_boxes"].shape == (2, 4)

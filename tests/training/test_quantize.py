@@ -12,7 +12,7 @@ import torch
 from mlsbrn_train.config import load_config, packaged_config
 from mlsbrn_train.export import export_model
 from mlsbrn_train.onnx_weights import checkpoint_from_onnx
-from mlsbrn_train.quantize import WEIGHTS_DTYPE, calibration_tiles
+from mlsbrn_train.quantize import WEIGHTS_DTYPE, calibration_tiles, dataset_tiles
 from train_fixtures import tiny_model_with_distinct_norms
 
 from mlsbrn_geo.contract import METADATA_KEY
@@ -36,6 +36,27 @@ def test_calibration_tiles_are_core_inputs_and_repeatable():
     assert len(a) == 5 and all(t.shape == (1, 3, 128, 128) and t.dtype == np.float32 for t in a)
     assert all(np.array_equal(x, y) for x, y in zip(a, b))
     assert all(0.0 <= t.min() and t.max() <= 255.0 and t.std() > 1.0 for t in a)
+
+
+def test_dataset_tiles_fit_the_exported_input_side(tmp_path):
+    """Training tiles smaller than the exported graph's input are padded with zeros at the bottom and right
+    (as the core pads edge tiles); larger ones are cropped."""
+    from affine import Affine
+
+    from mlsbrn_geo.raster import write_rgb_geotiff
+
+    (tmp_path / "images").mkdir()
+    rng = np.random.default_rng(0)
+    pix = rng.integers(1, 255, (3, 48, 48)).astype(np.float32)
+    write_rgb_geotiff(tmp_path / "images" / "a.tif", pix, "EPSG:32633", Affine(0.5, 0, 0, 0, -0.5, 0))
+    (tmp_path / "train.json").write_text(json.dumps({"images": [{"id": 1, "file_name": "images/a.tif"}]}))
+    same = dataset_tiles(tmp_path / "train.json", tmp_path)
+    padded = dataset_tiles(tmp_path / "train.json", tmp_path, tile=64)
+    cropped = dataset_tiles(tmp_path / "train.json", tmp_path, tile=32)
+    assert same[0].shape == (1, 3, 48, 48) and np.array_equal(same[0][0], pix)
+    assert padded[0].shape == (1, 3, 64, 64) and np.array_equal(padded[0][0, :, :48, :48], pix)
+    assert not padded[0][0, :, 48:, :].any() and not padded[0][0, :, :, 48:].any()
+    assert cropped[0].shape == (1, 3, 32, 32) and np.array_equal(cropped[0][0], pix[:, :32, :32])
 
 
 def test_quantised_graph_runs_int8_convs_and_says_so(tiny):

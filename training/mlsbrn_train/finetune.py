@@ -454,7 +454,8 @@ def finetune(
     if settings.get("int8_activations"):  # ranges from the user's own tiles, not generated ones
         from .quantize import dataset_tiles
 
-        settings["calibration"] = dataset_tiles(ds / "train.json", ds)
+        side = int(settings.get("tile_size") or loaded.config.data.tile_size)  # the exported input side
+        settings["calibration"] = dataset_tiles(ds / "train.json", ds, tile=side)
     export_model(loaded.model, loaded.config, tmp, overwrite=True, step=loaded.step, **settings)
     try:
         _record_in_metadata(tmp, target, overwrite, base_info, ds_info)

@@ -111,6 +111,27 @@ def pseudo_boxes_n(footprint_boxes: Tensor, enlarge: Sequence[float], size_hw: T
     return clip_boxes(torch.cat([c - wh / 2, c + wh / 2], 1), size_hw)
 
 
+#: Target entries that are not one row per building (never filtered with the buildings).
+PER_IMAGE_KEYS = ("ignore_boxes", "offset_angle_sincos")
+
+#: An anchor or proposal that lies at least this share inside an ignore region (and matches no building)
+#: is neither positive nor negative.
+IGNORE_IOA = 0.5
+
+
+def ignored(boxes: Tensor, ignore_boxes: Optional[Tensor], labels: Tensor) -> Tensor:
+    """Bool ``[A]``: ``boxes`` ``[A, 4]`` labelled background (``labels == 0``) whose intersection
+    with an ignore box ``[M, 4]``, over their own area, is at least :data:`IGNORE_IOA`."""
+    if ignore_boxes is None or ignore_boxes.numel() == 0 or boxes.numel() == 0:
+        return torch.zeros(boxes.shape[0], dtype=torch.bool, device=boxes.device)
+    ig = ignore_boxes.to(boxes.dtype)
+    lt = torch.maximum(boxes[:, None, :2], ig[None, :, :2])
+    rb = torch.minimum(boxes[:, None, 2:], ig[None, :, 2:])
+    inter = (rb - lt).clamp(min=0).prod(-1)
+    area = (boxes[:, 2:] - boxes[:, :2]).clamp(min=1e-6).prod(-1)
+    return ((inter / area[:, None]).max(1).values >= IGNORE_IOA) & (labels == 0)
+
+
 def detection_targets(
     targets: List[Dict[str, Tensor]],
     tan_pred: Optional[Tensor],
@@ -147,7 +168,10 @@ def detection_targets(
         d = dict(t)
         if not bool(keep.all()):  # degenerate (pseudo) boxes would give infinite regression targets
             n = boxes.shape[0]
-            d = {k: (v[keep] if v.dim() > 0 and v.shape[0] == n else v) for k, v in t.items()}
+            d = {
+                k: (v[keep] if k not in PER_IMAGE_KEYS and v.dim() > 0 and v.shape[0] == n else v)
+                for k, v in t.items()
+            }
             boxes = boxes[keep]
         d["boxes"] = boxes
         d["labels"] = torch.ones((boxes.shape[0],), dtype=torch.int64, device=boxes.device)

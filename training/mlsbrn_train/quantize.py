@@ -73,9 +73,13 @@ def calibration_tiles(
     return tiles
 
 
-def dataset_tiles(annotations: PathLike, images: PathLike, n_tiles: int = 32) -> List[np.ndarray]:
+def dataset_tiles(
+    annotations: PathLike, images: PathLike, n_tiles: int = 32, tile: Optional[int] = None
+) -> List[np.ndarray]:
     """Up to ``n_tiles`` model inputs ``[1, 3, tile, tile]`` float32 from the tiles of a COCO dataset
-    (``mlsbrn prepare`` writes them as the core reads them: 8-bit RGB at the model GSD), evenly spaced."""
+    (``mlsbrn prepare`` writes them as the core reads them: 8-bit RGB at the model GSD), evenly spaced.
+    With ``tile`` (the exported graph's input side, px) each is placed at the top-left of a zero tile of
+    that side, or cropped to it, as the core pads an image's edge tiles."""
     import rasterio
 
     recs = json.loads(Path(annotations).read_text()).get("images", [])
@@ -85,7 +89,13 @@ def dataset_tiles(annotations: PathLike, images: PathLike, n_tiles: int = 32) ->
     tiles = []
     for k in pick:
         with rasterio.open(Path(images) / recs[k]["file_name"]) as src:
-            tiles.append(src.read((1, 2, 3)).astype(np.float32)[None])
+            arr = src.read((1, 2, 3)).astype(np.float32)
+        if tile is not None and arr.shape[1:] != (tile, tile):
+            canvas = np.zeros((3, tile, tile), np.float32)
+            h, w = min(tile, arr.shape[1]), min(tile, arr.shape[2])
+            canvas[:, :h, :w] = arr[:, :h, :w]
+            arr = canvas
+        tiles.append(arr[None])
     return tiles
 
 

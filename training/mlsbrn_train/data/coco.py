@@ -9,7 +9,9 @@ Per image: ``file_name``, ``height``, ``width`` and optionally ``gsd_m``, ``off_
 Field rules (so that split files made by :mod:`mlsbrn_train.data.splits` read back right): the roof is
 ``roof_mask`` if present, else ``segmentation`` when the annotation has an ``offset``; the footprint is
 ``footprint_mask`` if present, else roof - offset, else ``segmentation``. Crowd / ignored instances are
-dropped. The image level comes from the fields present (:func:`mlsbrn_train.levels.level_of`).
+kept as ignore regions: their box (``building_bbox``, else ``bbox``), where detections are neither
+rewarded nor penalised (as mmdetection's ``gt_bboxes_ignore``). The image level comes from the fields
+present in the other annotations (:func:`mlsbrn_train.levels.level_of`).
 """
 
 from __future__ import annotations
@@ -81,6 +83,15 @@ def parse_annotation(ann: Dict[str, Any]) -> Optional[BuildingSample]:
     )
 
 
+def ignore_region(ann: Dict[str, Any]) -> Optional[np.ndarray]:
+    """The box polygon ``[4, 2]`` of a crowd / ignored annotation (``building_bbox``, else ``bbox``)."""
+    xywh = ann.get("building_bbox") or ann.get("bbox")
+    if not xywh or len(xywh) != 4 or not (float(xywh[2]) > 0 and float(xywh[3]) > 0):
+        return None
+    x, y, w, h = (float(v) for v in xywh)
+    return np.array([[x, y], [x + w, y], [x + w, y + h], [x, y + h]], np.float64)
+
+
 def read_rgb(path: Path) -> np.ndarray:
     """Image file -> ``[H, W, 3]`` uint8 RGB. GeoTIFFs are read with rasterio (no libtiff tag warnings;
     more than 8 bits are scaled by the image maximum), other formats with OpenCV."""
@@ -149,6 +160,7 @@ class CocoBuildings:
         anns = self.annotations(i)
         buildings = [b for b in (parse_annotation(a) for a in anns) if b is not None]
         usable = [a for a in anns if not (a.get("iscrowd", 0) or a.get("ignore_flag", 0))]
+        ignored = [ignore_region(a) for a in anns if a.get("iscrowd", 0) or a.get("ignore_flag", 0)]
         has_off = all(a.get("offset") is not None for a in usable) if usable else True
         has_h = all(a.get("building_height") is not None for a in usable) if usable else True
         if not has_off:
@@ -167,6 +179,7 @@ class CocoBuildings:
             off_nadir_deg=rec.get("off_nadir_deg"),
             offset_angle_deg=rec.get("offset_angle_deg"),
             name=str(rec.get("file_name", i)),
+            ignore_regions=[r for r in ignored if r is not None],
         )
 
     def level(self, i: int) -> str:

@@ -32,6 +32,8 @@ class Sample:
 
     ``has_offsets`` / ``has_heights`` say what the annotation holds (they fix the supervision level);
     ``off_nadir_deg`` / ``offset_angle_deg`` are the image angles when the source states them.
+    ``ignore_regions`` are polygons ``[V, 2]`` px (boxes, as the annotations give them) where detections
+    are neither rewarded nor penalised: buildings whose roof is unknown (``ignore_flag``).
     """
 
     image: np.ndarray
@@ -42,6 +44,7 @@ class Sample:
     off_nadir_deg: Optional[float] = None
     offset_angle_deg: Optional[float] = None
     name: str = ""
+    ignore_regions: List[np.ndarray] = field(default_factory=list)
     extras: dict = field(default_factory=dict)
 
     @property

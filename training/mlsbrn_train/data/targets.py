@@ -41,6 +41,18 @@ def _inside(poly, w: int, h: int) -> bool:
     return min(b[2], w) - max(b[0], 0) >= MIN_BOX_PX and min(b[3], h) - max(b[1], 0) >= MIN_BOX_PX
 
 
+def ignore_boxes(regions, w: int, h: int) -> np.ndarray:
+    """Boxes ``[M, 4]`` float32 of the ignore regions, clipped to the tile; empty ones dropped."""
+    out = []
+    for r in regions:
+        b = poly_box(r)
+        b[0::2] = np.clip(b[0::2], 0, w)
+        b[1::2] = np.clip(b[1::2], 0, h)
+        if b[2] - b[0] >= MIN_BOX_PX and b[3] - b[1] >= MIN_BOX_PX:
+            out.append(b)
+    return np.array(out, np.float32).reshape(-1, 4)
+
+
 def to_targets(sample: Sample) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
     """Image ``[3, H, W]`` float 0..255 and the target dict documented in :mod:`mlsbrn_train.model.mlsbrn`.
 
@@ -89,6 +101,7 @@ def to_targets(sample: Sample) -> Tuple[torch.Tensor, Dict[str, torch.Tensor]]:
             dtype=torch.float32,
         ),
         "view_valid": torch.tensor(bool(valid)),
+        "ignore_boxes": torch.from_numpy(ignore_boxes(sample.ignore_regions, w, h)),
     }
     image = torch.from_numpy(img.transpose(2, 0, 1).astype(np.float32))
     return image, target

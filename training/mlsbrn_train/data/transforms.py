@@ -40,7 +40,14 @@ def _map_sample(
     if angle is not None:
         phi = np.radians(angle)
         angle = float(view_geometry.offset_angle_deg(vec(np.array([[np.cos(phi), np.sin(phi)]]))[0]))
-    return s.copy(image=image, buildings=buildings, offset_angle_deg=angle, gsd_m=gsd_m or s.gsd_m)
+    regions = [pts(np.asarray(r, np.float64)) for r in s.ignore_regions]
+    return s.copy(
+        image=image,
+        buildings=buildings,
+        offset_angle_deg=angle,
+        gsd_m=gsd_m or s.gsd_m,
+        ignore_regions=regions,
+    )
 
 
 def hflip(s: Sample) -> Sample:

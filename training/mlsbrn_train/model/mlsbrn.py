@@ -38,13 +38,16 @@ from .offset_field import OffsetField, build_field_modules
 
 
 class GatedRPN(RegionProposalNetwork):
-    """RPN whose anchors are ignored (label -1) for images with ``rpn_on == 0`` in their target."""
+    """RPN whose anchors are ignored (label -1) for images with ``rpn_on == 0`` in their target, and
+    whose background anchors inside an ignore region (``ignore_boxes``) are ignored too."""
 
     def assign_targets_to_anchors(self, anchors, targets):  # type: ignore[override]
         labels, matched = super().assign_targets_to_anchors(anchors, targets)
         for i, t in enumerate(targets):
             if float(t["rpn_on"]) == 0.0:
                 labels[i] = torch.full_like(labels[i], -1.0)
+            else:
+                labels[i][lv.ignored(anchors[i], t.get("ignore_boxes"), labels[i])] = -1.0
         return labels, matched
 
     def compute_loss(self, objectness, pred_bbox_deltas, labels, regression_targets):  # type: ignore[override]
@@ -138,6 +141,15 @@ class BuildingRoIHeads(RoIHeads):
         out["height_enc"] = self.height_head(coarse) if self.height_head is not None else None
         return out
 
+    def assign_targets_to_proposals(self, proposals, gt_boxes, gt_labels):  # type: ignore[override]
+        """torchvision's assignment, then background proposals inside an ignore region are left out of
+        the sampling (label -1); the regions are those of the targets of the current training step."""
+        matched, labels = super().assign_targets_to_proposals(proposals, gt_boxes, gt_labels)
+        regions = getattr(self, "_ignore_boxes", None) or [None] * len(labels)
+        for i, (p, ig) in enumerate(zip(proposals, regions)):
+            labels[i][lv.ignored(p, ig, labels[i])] = -1
+        return matched, labels
+
     # ---------------------------------------------------------------------------------------------
     def forward_train(
         self,
@@ -147,7 +159,13 @@ class BuildingRoIHeads(RoIHeads):
         targets: List[Dict[str, Tensor]],
         gates: Dict[str, Tensor],
     ) -> Dict[str, Tensor]:
-        proposals, matched_idxs, labels, regression_targets = self.select_training_samples(proposals, targets)
+        self._ignore_boxes = [t.get("ignore_boxes") for t in targets]
+        try:
+            proposals, matched_idxs, labels, regression_targets = self.select_training_samples(
+                proposals, targets
+            )
+        finally:
+            self._ignore_boxes = None
         box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
         class_logits, box_regression = self.box_predictor(box_features)
         w_roi = torch.cat([gates["box"][i].expand(len(lab)) for i, lab in enumerate(labels)])
