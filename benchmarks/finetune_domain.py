@@ -9,12 +9,17 @@ images the layer also has a ``height`` field (metres). Nothing else: no roofs, n
 1. ``images``: ``--images`` training images (seeds from 700000, never a held-out seed) written as a user
    has them: ``OUT/images/NNN/image.tif`` + ``footprints.geojson``.
 2. ``prepare``: ``mlsbrn prepare`` of every image with the default's tiling, no validation strip
-   (held-out images of the domain measure instead): ``OUT/datasets/N/NNN`` (footprints only, X^N) and,
+   (held-out images of the domain measure instead): ``OUT/datasets/N/NNN`` (footprints only, X^N),
+   ``OUT/datasets/I/NNN`` (the same footprints with ``--offsets-from-image``) and,
    for the images with heights, ``OUT/datasets/H/NNN`` (``--height-field height --no-view-offsets``:
    footprint + height, X^H, the level the issue names; with view offsets these would be X^OH).
-3. ``finetune``: ``mlsbrn-train finetune DATASETS... --from default`` for two arms and ``--seeds``:
-   ``xn`` (all images, X^N) and ``xn_xh`` (the same images, heights on 30 %: X^N + X^H). One torch thread
-   per run, ``--parallel`` runs at a time; a rerun skips finished runs.
+3. ``finetune``: ``mlsbrn-train finetune DATASETS... --from default`` for the ``--arms`` and ``--seeds``:
+   ``xn`` (all images, X^N); ``xn_xh`` (the same images, heights on 30 %: X^N + X^H); ``xn_rofe`` (X^N,
+   only the ROFE head trains); ``xn_img`` (X^N layers prepared with ``--offsets-from-image``: each roof
+   found in the image along its view, :mod:`mlsbrn_geo.roof_search`, so the tiles are pseudo-X^OH with
+   ignore regions where no roof was placed; the user still gives only footprints, the image and its view
+   metadata do the rest). One torch thread per run, ``--parallel`` runs at a time; a rerun skips
+   finished runs.
 4. ``evaluate``: ``benchmarks/accuracy.py`` on held-out images of the domain (seeds from 900000, the
    issue-17 "outside" split: ``--gsd 0.3 --size 768 --bands pan --dtype uint16 --off-nadir 40,45``) for
    the default and every fine-tuned ``model.onnx``, each at its own default settings (a fine-tuned model
@@ -324,6 +329,15 @@ def summarise(evals: Dict[str, Dict[str, Any]], args) -> Dict[str, Any]:
     return {"runs": runs, "arms": arms, "f1_gain_per_seed": gains}
 
 
+def _search_text(search: Optional[Dict[str, int]]) -> str:
+    if not search:
+        return "nothing (not run)"
+    return (
+        f"{search['placed']} of {search['searched']} footprints, the other {search['ignored']} being ignore "
+        "regions"
+    )
+
+
 def write_doc(path: Path, data: Dict[str, Any], summary: Dict[str, Any], args, minutes) -> None:
     from mlsbrn_geo.io_atomic import atomic_path
 
@@ -345,7 +359,9 @@ def write_doc(path: Path, data: Dict[str, Any], summary: Dict[str, Any], args, m
         f"footprint layers (GeoJSON, EPSG:4326); heights (`--height-field height`) on "
         f"{len(data['heights_images'])} of them ({args.heights_share:.0%}). Training tiles: "
         f"{data['train_tiles']['xn']} (384 px at 0.5 m, the default's tiling); tile levels X^N only: "
-        f"{data['tile_levels']['xn']}, X^N + X^H: {data['tile_levels']['xn_xh']}.",
+        f"{data['tile_levels']['xn']}, X^N + X^H: {data['tile_levels']['xn_xh']}, X^N with roofs found in "
+        f"the image (`--offsets-from-image`): {data['tile_levels'].get('xn_img')}; the search placed "
+        f"{_search_text(data.get('roof_search'))}.",
         "",
         f"**Fine-tuning**: {args.steps} steps each (batch 2, SGD, lr {args.lr or 0.002}), wall minutes per run: "
         + ", ".join(f"{Path(k).parent.name}/{Path(k).name} {v / 60:.1f}" for k, v in minutes.items())
