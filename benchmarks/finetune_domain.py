@@ -52,9 +52,9 @@ HERE = Path(__file__).resolve().parent
 #: The target domain: generator settings outside the default's training ranges.
 DOMAIN = {"gsd_m": 0.3, "size": 768, "bands": "pan", "dtype": "uint16", "off_nadir": (40.0, 45.0)}
 TRAIN_FIRST_SEED = 700_000
-ARMS = ("xn", "xn_xh", "xn_rofe", "xn_img")
+ARMS = ("xn", "xn_xh", "xn_rofe", "xn_img", "xn_img_lr", "xoh_true")
 #: Extra ``finetune`` arguments per arm (``xn_rofe``: X^N only, and only the head X^N supervises trains).
-ARM_ARGS = {"xn_rofe": ["--train-only", "roi_heads.rofe_head"]}
+ARM_ARGS = {"xn_rofe": ["--train-only", "roi_heads.rofe_head"], "xn_img_lr": ["--lr", "0.0005"]}
 ARM_LABEL = {
     "default": "default (no fine-tuning)",
     "default_rofe": "default, ROFE footprints",
@@ -62,6 +62,8 @@ ARM_LABEL = {
     "xn_xh": "fine-tuned, X^N + X^H",
     "xn_rofe": "fine-tuned, X^N only, ROFE head only",
     "xn_img": "fine-tuned, X^N only, roofs found in the image (pseudo X^OH)",
+    "xn_img_lr": "the same, lr 0.0005",
+    "xoh_true": "fine-tuned, true X^OH (every height known, offsets from the view): the bound",
 }
 
 
@@ -81,7 +83,8 @@ def make_image(i: int, out: str, with_heights: bool) -> str:
 
     folder = Path(out) / "images" / f"{i:03d}"
     layer = folder / "footprints.geojson"
-    if layer.is_file():
+    truth = folder / "truth.geojson"  # every footprint with its true height: the oracle arm's layer
+    if layer.is_file() and truth.is_file():
         return str(folder)
     folder.mkdir(parents=True, exist_ok=True)
     rng = np.random.default_rng(TRAIN_FIRST_SEED + i)
@@ -95,18 +98,22 @@ def make_image(i: int, out: str, with_heights: bool) -> str:
         dtype=DOMAIN["dtype"],
     )
     scene = render_scene(spec)
-    write_geotiff(scene, folder / "image.tif", overwrite=True)
+    if not (folder / "image.tif").is_file():
+        write_geotiff(scene, folder / "image.tif", overwrite=True)
     t = scene.transform
     to_map = (t.a, t.b, t.d, t.e, t.xoff, t.yoff)
-    rows: Dict[str, Any] = {
-        "geometry": [affinity.affine_transform(b.footprint, to_map) for b in scene.buildings]
-    }
-    if with_heights:
-        rows["height"] = [round(float(b.height_m), 2) for b in scene.buildings]
-    frame = gpd.GeoDataFrame(rows, crs=scene.crs).to_crs("EPSG:4326")
-    tmp = folder / ".footprints.part.geojson"
-    frame.to_file(tmp, driver="GeoJSON")
-    os.replace(tmp, layer)
+    geoms = [affinity.affine_transform(b.footprint, to_map) for b in scene.buildings]
+    heights = [round(float(b.height_m), 2) for b in scene.buildings]
+    for path, rows in (
+        (layer, {"geometry": geoms, **({"height": heights} if with_heights else {})}),
+        (truth, {"geometry": geoms, "height": heights}),
+    ):
+        if path.is_file():
+            continue
+        frame = gpd.GeoDataFrame(rows, crs=scene.crs).to_crs("EPSG:4326")
+        tmp = folder / f".{path.stem}.part.geojson"
+        frame.to_file(tmp, driver="GeoJSON")
+        os.replace(tmp, path)
     return str(folder)
 
 
@@ -117,17 +124,17 @@ def prepare_image(folder: str, out: str, with_heights: bool) -> Dict[str, Any]:
 
     f = Path(folder)
     done: Dict[str, Any] = {}
-    todo = [("N", None), ("I", None)] + ([("H", "height")] if with_heights else [])
+    todo = [("N", None), ("I", None), ("T", "height")] + ([("H", "height")] if with_heights else [])
     for level, field in todo:
         ds = Path(out) / "datasets" / level / f.name
         if not (ds / "dataset.json").is_file():
             ds.parent.mkdir(parents=True, exist_ok=True)
             prepare_dataset(
                 f / "image.tif",
-                f / "footprints.geojson",
+                f / ("truth.geojson" if level == "T" else "footprints.geojson"),
                 ds,
                 height_field=field,
-                use_view=False,
+                use_view=level == "T",
                 offsets_from_image=level == "I",
                 val_fraction=0.0,
             )
@@ -148,13 +155,14 @@ def stage_data(out: Path, n: int, share: float, parallel: int) -> Dict[str, Any]
     with _pool(parallel) as ex:
         reports = list(ex.map(prepare_image, folders, [str(out)] * n, [i in with_h for i in range(n)]))
     t2 = time.perf_counter()
-    levels: Dict[str, Dict[str, int]] = {"xn": {}, "xn_xh": {}, "xn_img": {}}
-    tiles = {"xn": 0, "xn_xh": 0, "xn_img": 0}
+    levels: Dict[str, Dict[str, int]] = {"xn": {}, "xn_xh": {}, "xn_img": {}, "xoh_true": {}}
+    tiles = {"xn": 0, "xn_xh": 0, "xn_img": 0, "xoh_true": 0}
     search = {"searched": 0, "placed": 0, "ignored": 0}
     for i, rep in enumerate(reports):
         for k in search:
             search[k] += int((rep["I"].get("offsets_from_image") or {}).get(k, 0))
-        for arm, level in (("xn", "N"), ("xn_xh", "H" if i in with_h else "N"), ("xn_img", "I")):
+        arm_level = (("xn", "N"), ("xn_xh", "H" if i in with_h else "N"), ("xn_img", "I"), ("xoh_true", "T"))
+        for arm, level in arm_level:
             r = rep[level]
             tiles[arm] += int(r["train_tiles"])
             for k, v in (r.get("tile_levels") or {}).get("train", {}).items():
@@ -185,8 +193,10 @@ def arm_datasets(out: Path, arm: str, n: int, share: float) -> List[str]:
     with_h = set(heights_images(n, share))
 
     def level(i: int) -> str:
-        if arm == "xn_img":
+        if arm in ("xn_img", "xn_img_lr"):
             return "I"
+        if arm == "xoh_true":
+            return "T"
         return "H" if arm == "xn_xh" and i in with_h else "N"
 
     return [str(out / "datasets" / level(i) / f"{i:03d}") for i in range(n)]

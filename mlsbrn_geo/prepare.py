@@ -861,9 +861,8 @@ def prepare_dataset(
             (model px) override them.
         bands: 1-based band numbers as in ``reconstruct``.
         use_view: derive offsets from heights and the image's view angles (X^OH) when these are known.
-        offsets_from_image: find the roof of every footprint that has no offset yet in the image itself,
-            along the view (:mod:`mlsbrn_geo.roof_search`; needs the view angles): pseudo-X^OH labels
-            with the implied heights; footprints whose roof cannot be placed become ignore regions.
+        offsets_from_image: roofs of footprints without an offset found in the image along the view
+            (:mod:`mlsbrn_geo.roof_search`): pseudo X^OH; unplaced ones become ignore regions.
         progress, cancel: called / checked once per tile.
 
     Returns a :class:`PrepareReport`. Nothing is left in ``out_dir`` unless the whole dataset is written.
@@ -875,18 +874,11 @@ def prepare_dataset(
     with RasterSource(image, bands=bands) as src:
         if src.crs is None:  # pragma: no cover - RasterSource refuses it already
             raise InputError(f"{image} has no CRS / georeference; georeference it first")
+        heights = (height_field, levels_field, storey_m)
         found = _read_buildings(
-            src,
-            image,
-            footprints,
-            layer,
-            (height_field, levels_field, storey_m),
-            (roofs, roofs_layer),
-            use_view,
-            offsets_from_image,
-            progress,
-            cancel,
-        )
+            src, image, footprints, layer, heights, (roofs, roofs_layer), use_view, offsets_from_image,
+            progress, cancel,
+        )  # fmt: skip
         plan, jobs, members = _tiles_with_buildings(src, found.records, tile, overlap, gsd)
         train_ids, val_ids = _checked_split(jobs, val_fraction, src, tile)
         clean_stale_folders(out.resolve().parent)
