@@ -3,18 +3,20 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import onnx
 import pytest
 import torch
 from mlsbrn_train.cli import main as train_main
-from mlsbrn_train.config import load_config, packaged_config
+from mlsbrn_train.config import LOSS_TERMS, inference_loss_terms, load_config, packaged_config
 from mlsbrn_train.finetune import (
     DEFAULT_CHECKPOINT,
     base_export_settings,
     combine_datasets,
     export_settings,
     finetune,
+    finetune_config,
     resolve_base,
 )
 from mlsbrn_train.onnx_weights import metadata_of
@@ -274,3 +276,21 @@ def test_a_quantised_base_gives_a_quantised_model_calibrated_on_the_dataset(prep
     q = meta["architecture"]["quantization"]
     assert meta["architecture"]["weights_dtype"].startswith("int8 QDQ")
     assert q["calibration"] == f"MinMax on {min(32, rep.train_tiles)} tiles given"
+
+
+def test_finetune_trains_the_loss_terms_of_the_heads_inference_uses():
+    cfg = load_config(packaged_config("sensor_terraced"))
+    m = cfg.model
+    m.offset_field, m.offset_field_rois, m.offset_field_angle = True, True, True
+    assert inference_loss_terms(m) == tuple(t for t in LOSS_TERMS if t not in ("offset", "offset_angle"))
+    m.offset_field_rois = False  # RoI offsets from the offset head: it trains
+    assert "offset" in inference_loss_terms(m) and "offset_angle" not in inference_loss_terms(m)
+    m.offset_field = False  # no field: every head is used
+    assert inference_loss_terms(m) == LOSS_TERMS
+    meta = {"tile_size": 256, "gsd_m": 0.5}
+    cfg.loss_terms = ("offset_field",)  # a base whose last stage trained one head
+    ft = finetune_config(cfg, Path("ds"), meta, steps=10)
+    assert ft.loss_terms == ()  # () = every term
+    m.offset_field, m.offset_field_rois = True, True
+    ft = finetune_config(cfg, Path("ds"), meta, steps=10)
+    assert set(ft.loss_terms) == set(LOSS_TERMS) - {"offset", "offset_angle"}

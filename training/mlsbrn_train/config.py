@@ -398,6 +398,19 @@ DETECTION_TERMS = ("rpn_objectness", "rpn_box", "box_cls", "box_reg", "roof_mask
 LOSS_TERMS = DETECTION_TERMS + ("off_nadir", "offset_angle", "offset_field")
 
 
+def inference_loss_terms(m: ModelConfig) -> Tuple[str, ...]:
+    """The loss terms of the heads a model's inference uses: :data:`LOSS_TERMS` less ``offset`` when the
+    per-building offsets come from the offset field (``offset_field_rois``) and less ``offset_angle`` when
+    the image angle does (``offset_field_angle``). Fine-tuning trains these: a head that inference replaces
+    has a heavy weight (offset 16, angle 8) and, left in, its gradient floods the shared trunk."""
+    unused = set()
+    if m.offset_field and m.offset_field_rois:
+        unused.add("offset")
+    if m.offset_field and m.offset_field_angle:
+        unused.add("offset_angle")
+    return tuple(t for t in LOSS_TERMS if t not in unused)
+
+
 def validate(cfg: TrainConfig) -> None:
     m, d, s = cfg.model, cfg.data, cfg.schedule
     problems = []

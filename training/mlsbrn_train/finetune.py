@@ -321,8 +321,8 @@ def _has_level(meta: Dict[str, Any], level: str) -> bool:
 
 
 def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, **opts: Any):
-    """The base's config turned into a fine-tuning config on ``dataset`` (every level, every loss term)."""
-    from .config import SensorConfig, validate
+    """The base's config turned into a fine-tuning config on ``dataset`` (every level; the loss terms of the heads its inference uses)."""
+    from .config import LOSS_TERMS, SensorConfig, inference_loss_terms, validate
 
     cfg = copy.deepcopy(base_cfg)
     cfg.name = f"{base_cfg.name}-finetune"
@@ -334,7 +334,9 @@ def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, *
     cfg.data.levels = ()
     cfg.data.num_workers = 0
     cfg.data.augment.sensor = SensorConfig()  # the user's own imagery: no domain randomisation toward it
-    cfg.train_only, cfg.loss_terms = (), ()  # a base's last stage may have trained one head only
+    # every head inference uses (a base's last stage may have trained one head only)
+    terms = inference_loss_terms(cfg.model)
+    cfg.loss_terms = () if set(terms) == set(LOSS_TERMS) else terms
     cfg.train_only = tuple(opts.get("train_only") or ())
     s = cfg.schedule
     s.steps = int(steps)
@@ -473,6 +475,7 @@ def finetune(
             "batch_size": cfg.schedule.batch_size,
             "seed": seed,
             "train_only": list(train_only),
+            "loss_terms": list(cfg.loss_terms),
             "evaluate": bool(evaluate),
             "device": device,
         },
