@@ -171,9 +171,7 @@ def test_offsets_from_image_at_nadir_is_one_clear_line(scene_files, tmp_path, ca
     sc, d = scene_files
     img = tmp_path / "nadir.tif"
     shutil.copy(d / "image.tif", img)
-    (tmp_path / "nadir.tif.view.json").write_text(
-        json.dumps({"off_nadir_deg": 0.0, "sensor_azimuth_deg": 90})
-    )
+    (tmp_path / "nadir.tif.view.json").write_text(json.dumps({"off_nadir_deg": 0.0, "sensor_azimuth_deg": 90}))
     out = tmp_path / "out"
     code = main(["prepare", str(img), "--footprints", str(d / "footprints.geojson"), "--offsets-from-image",
                  "--val-fraction", "0", "-o", str(out), "--quiet"])  # fmt: skip
