@@ -18,7 +18,10 @@ images the layer also has a ``height`` field (metres). Nothing else: no roofs, n
    only the ROFE head trains); ``xn_img`` (X^N layers prepared with ``--offsets-from-image``: each roof
    found in the image along its view, :mod:`mlsbrn_geo.roof_search`, so the tiles are pseudo-X^OH with
    ignore regions where no roof was placed; the user still gives only footprints, the image and its view
-   metadata do the rest). One torch thread per run, ``--parallel`` runs at a time; a rerun skips
+   metadata do the rest); ``xn_img_lr`` (the same, lr 0.0005); ``xh_img`` (the images with heights
+   prepared with ``--height-field height``, so their view gives every offset (X^OH), the others as in
+   ``xn_img``); ``xoh_true`` (every image with every true height and the view's offsets: the bound that
+   labels can give). One torch thread per run, ``--parallel`` runs at a time; a rerun skips
    finished runs.
 4. ``evaluate``: ``benchmarks/accuracy.py`` on held-out images of the domain (seeds from 900000, the
    issue-17 "outside" split: ``--gsd 0.3 --size 768 --bands pan --dtype uint16 --off-nadir 40,45``) for
@@ -52,7 +55,7 @@ HERE = Path(__file__).resolve().parent
 #: The target domain: generator settings outside the default's training ranges.
 DOMAIN = {"gsd_m": 0.3, "size": 768, "bands": "pan", "dtype": "uint16", "off_nadir": (40.0, 45.0)}
 TRAIN_FIRST_SEED = 700_000
-ARMS = ("xn", "xn_xh", "xn_rofe", "xn_img", "xn_img_lr", "xoh_true")
+ARMS = ("xn", "xn_xh", "xn_rofe", "xn_img", "xn_img_lr", "xh_img", "xoh_true")
 #: Extra ``finetune`` arguments per arm (``xn_rofe``: X^N only, and only the head X^N supervises trains).
 ARM_ARGS = {"xn_rofe": ["--train-only", "roi_heads.rofe_head"], "xn_img_lr": ["--lr", "0.0005"]}
 ARM_LABEL = {
@@ -63,6 +66,7 @@ ARM_LABEL = {
     "xn_rofe": "fine-tuned, X^N only, ROFE head only",
     "xn_img": "fine-tuned, X^N only, roofs found in the image (pseudo X^OH)",
     "xn_img_lr": "the same, lr 0.0005",
+    "xh_img": "fine-tuned, heights on 30 % (X^OH from the view), roofs found in the image on the rest",
     "xoh_true": "fine-tuned, true X^OH (every height known, offsets from the view): the bound",
 }
 
@@ -155,13 +159,19 @@ def stage_data(out: Path, n: int, share: float, parallel: int) -> Dict[str, Any]
     with _pool(parallel) as ex:
         reports = list(ex.map(prepare_image, folders, [str(out)] * n, [i in with_h for i in range(n)]))
     t2 = time.perf_counter()
-    levels: Dict[str, Dict[str, int]] = {"xn": {}, "xn_xh": {}, "xn_img": {}, "xoh_true": {}}
-    tiles = {"xn": 0, "xn_xh": 0, "xn_img": 0, "xoh_true": 0}
+    levels: Dict[str, Dict[str, int]] = {"xn": {}, "xn_xh": {}, "xn_img": {}, "xh_img": {}, "xoh_true": {}}
+    tiles = {"xn": 0, "xn_xh": 0, "xn_img": 0, "xh_img": 0, "xoh_true": 0}
     search = {"searched": 0, "placed": 0, "ignored": 0}
     for i, rep in enumerate(reports):
         for k in search:
             search[k] += int((rep["I"].get("offsets_from_image") or {}).get(k, 0))
-        arm_level = (("xn", "N"), ("xn_xh", "H" if i in with_h else "N"), ("xn_img", "I"), ("xoh_true", "T"))
+        arm_level = (
+            ("xn", "N"),
+            ("xn_xh", "H" if i in with_h else "N"),
+            ("xn_img", "I"),
+            ("xh_img", "T" if i in with_h else "I"),
+            ("xoh_true", "T"),
+        )
         for arm, level in arm_level:
             r = rep[level]
             tiles[arm] += int(r["train_tiles"])
@@ -195,8 +205,10 @@ def arm_datasets(out: Path, arm: str, n: int, share: float) -> List[str]:
     def level(i: int) -> str:
         if arm in ("xn_img", "xn_img_lr"):
             return "I"
-        if arm == "xoh_true":
-            return "T"
+        if arm == "xoh_true" or (arm == "xh_img" and i in with_h):
+            return "T"  # every height (a layer with heights gives the same as truth.geojson)
+        if arm == "xh_img":
+            return "I"
         return "H" if arm == "xn_xh" and i in with_h else "N"
 
     return [str(out / "datasets" / level(i) / f"{i:03d}") for i in range(n)]
