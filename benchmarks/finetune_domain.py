@@ -71,6 +71,23 @@ ARM_LABEL = {
 }
 
 
+#: Arms with data of their own (the others train on another arm's: ``xn_rofe`` on ``xn``'s, ``xn_img_lr`` on
+#: ``xn_img``'s).
+DATA_ARMS = ("xn", "xn_xh", "xn_img", "xh_img", "xoh_true")
+
+
+def dataset_level(arm: str, has_heights: bool) -> str:
+    """The prepared dataset (``OUT/datasets/<level>``) arm ``arm`` trains on for an image whose layer has
+    heights (``has_heights``) or not: ``N`` footprints only, ``H`` + heights, ``I`` roofs found in the
+    image, ``T`` every height with the view's offsets (a layer with heights gives the same as
+    ``truth.geojson``)."""
+    if arm == "xoh_true" or (arm == "xh_img" and has_heights):
+        return "T"
+    if arm in ("xn_img", "xn_img_lr", "xh_img"):
+        return "I"
+    return "H" if arm == "xn_xh" and has_heights else "N"
+
+
 def heights_images(n: int, share: float, seed: int = 0) -> List[int]:
     """The images whose layer has heights: ``round(share * n)`` of them, a seeded choice."""
     k = int(round(share * n))
@@ -159,21 +176,14 @@ def stage_data(out: Path, n: int, share: float, parallel: int) -> Dict[str, Any]
     with _pool(parallel) as ex:
         reports = list(ex.map(prepare_image, folders, [str(out)] * n, [i in with_h for i in range(n)]))
     t2 = time.perf_counter()
-    levels: Dict[str, Dict[str, int]] = {"xn": {}, "xn_xh": {}, "xn_img": {}, "xh_img": {}, "xoh_true": {}}
-    tiles = {"xn": 0, "xn_xh": 0, "xn_img": 0, "xh_img": 0, "xoh_true": 0}
+    levels: Dict[str, Dict[str, int]] = {a: {} for a in DATA_ARMS}
+    tiles = {a: 0 for a in DATA_ARMS}
     search = {"searched": 0, "placed": 0, "ignored": 0}
     for i, rep in enumerate(reports):
         for k in search:
             search[k] += int((rep["I"].get("offsets_from_image") or {}).get(k, 0))
-        arm_level = (
-            ("xn", "N"),
-            ("xn_xh", "H" if i in with_h else "N"),
-            ("xn_img", "I"),
-            ("xh_img", "T" if i in with_h else "I"),
-            ("xoh_true", "T"),
-        )
-        for arm, level in arm_level:
-            r = rep[level]
+        for arm in DATA_ARMS:
+            r = rep[dataset_level(arm, i in with_h)]
             tiles[arm] += int(r["train_tiles"])
             for k, v in (r.get("tile_levels") or {}).get("train", {}).items():
                 levels[arm][k] = levels[arm].get(k, 0) + int(v)
@@ -201,17 +211,7 @@ def done_runs(out: Path, args) -> List[tuple]:
 
 def arm_datasets(out: Path, arm: str, n: int, share: float) -> List[str]:
     with_h = set(heights_images(n, share))
-
-    def level(i: int) -> str:
-        if arm in ("xn_img", "xn_img_lr"):
-            return "I"
-        if arm == "xoh_true" or (arm == "xh_img" and i in with_h):
-            return "T"  # every height (a layer with heights gives the same as truth.geojson)
-        if arm == "xh_img":
-            return "I"
-        return "H" if arm == "xn_xh" and i in with_h else "N"
-
-    return [str(out / "datasets" / level(i) / f"{i:03d}") for i in range(n)]
+    return [str(out / "datasets" / dataset_level(arm, i in with_h) / f"{i:03d}") for i in range(n)]
 
 
 def finetune_cmd(out: Path, arm: str, seed: int, args) -> List[str]:

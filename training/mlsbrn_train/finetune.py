@@ -321,7 +321,8 @@ def _has_level(meta: Dict[str, Any], level: str) -> bool:
 
 
 def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, **opts: Any):
-    """The base's config turned into a fine-tuning config on ``dataset`` (every level; the loss terms of the heads its inference uses)."""
+    """The base's config turned into a fine-tuning config on ``dataset`` (every level; the loss terms of
+    the heads its inference uses)."""
     from .config import LOSS_TERMS, SensorConfig, inference_loss_terms, validate
 
     cfg = copy.deepcopy(base_cfg)
