@@ -192,7 +192,8 @@ class ReconstructOptions:
     angle_mode: str = _option(
         "auto", str, Cli(
             "--angle-mode",
-            "image angles from the model (predicted), the image metadata, or metadata when present",
+            "image angles from the model (predicted), the image metadata, or metadata when present; "
+            "metadata angles also give every roof offset its direction",
         ), choices=ANGLE_MODES,
         gui=Gui("ANGLE_MODE", "View angles", "enum", labels=(
             ("Auto (image metadata if present, else predicted)", "auto"),

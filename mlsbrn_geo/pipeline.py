@@ -119,13 +119,34 @@ def footprint_source(asked: Optional[str], meta: ModelMetadata) -> str:
     return source
 
 
-def tile_settings(source: RasterSource, meta: ModelMetadata, options: ReconstructOptions) -> TileSettings:
-    """The per-tile settings: the options, completed by the model's metadata."""
+def offset_direction(
+    md: MetadataView, options: ReconstructOptions, scale: Sequence[float]
+) -> Optional[Tuple[float, float]]:
+    """The unit offset direction ``(dx, dy)`` in tile axes that a run projects the model's offsets onto:
+    the metadata view's when the run uses it (``angle_mode`` ``metadata``, or ``auto`` with metadata),
+    else ``None``. ``scale``: source pixels per model pixel (x, y)."""
+    if md.view is None or options.angle_mode == "predicted":
+        return None
+    ux, uy = md.view.offset_unit
+    dx, dy = ux / float(scale[0]), uy / float(scale[1])
+    n = math.hypot(dx, dy)
+    return (dx / n, dy / n) if n > 0 else None
+
+
+def tile_settings(
+    source: RasterSource,
+    meta: ModelMetadata,
+    options: ReconstructOptions,
+    direction: Optional[Tuple[float, float]] = None,
+) -> TileSettings:
+    """The per-tile settings: the options, completed by the model's metadata; ``direction``: see
+    :func:`offset_direction`."""
     score = options.score_threshold if options.score_threshold is not None else meta.score_threshold
     post = PostParams(
         score_threshold=float(score),
         mask_threshold=float(meta.mask_threshold),
         footprint_source=footprint_source(options.footprint_source, meta),
+        offset_direction=direction,
     )
     if post.footprint_source == "roof_height" and not meta.module_on("height"):
         raise InputError(
@@ -174,7 +195,6 @@ def plan(source: RasterSource, meta: ModelMetadata, options: ReconstructOptions)
     overlap, work = estimate(source, meta, options)
     work.check(options.max_tiles)
     tiles = plan_tiles(source.width, source.height, meta.tile_size, overlap, work.scale)
-    settings = tile_settings(source, meta, options)
     gsd = source.gsd_m if source.gsd_m is not None else float(meta.gsd_m)
     md = metadata_view(source, options, gsd)
     if options.angle_mode == "metadata" and md.view is None:
@@ -182,6 +202,7 @@ def plan(source: RasterSource, meta: ModelMetadata, options: ReconstructOptions)
             "angle_mode='metadata' but the image has no usable view metadata (IMD, DIMAP, tags or "
             "IMAGE.view.json sidecar); pass off_nadir_deg and sensor_azimuth_deg (CLI: --off-nadir, --azimuth)"
         )
+    settings = tile_settings(source, meta, options, offset_direction(md, options, work.scale))
     return RunPlan(tiles, overlap, work, settings, md, gsd)
 
 
@@ -377,6 +398,7 @@ def run_record(
             "out_crs": str(out_crs) if out_crs is not None else None,
             "score_threshold": post.score_threshold,
             "footprint_source": post.footprint_source,
+            "offsets_projected_onto": "metadata view" if post.offset_direction is not None else None,
             "tta": outcome.tta,
         },
         "timings": outcome.timings,

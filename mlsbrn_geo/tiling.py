@@ -25,6 +25,7 @@ from shapely import wkb
 from .model import Predictor, TileDetections, check_detections, model_label
 from .options import FOOTPRINT_SOURCES
 from .vectorize import masks_to_polygons, tile_to_source, translate
+from .view import project_offsets
 
 if TYPE_CHECKING:
     from .raster import RasterSource
@@ -328,6 +329,10 @@ class PostParams:
     mask_threshold: float = 0.5
     footprint_source: str = "rofe"  # one of FOOTPRINT_SOURCES
     max_nodata_fraction: float = 0.5
+    #: Unit ``(dx, dy)`` in tile axes of the image's offset direction when its view metadata gives it:
+    #: the model's offsets are projected onto it (:func:`mlsbrn_geo.view.project_offsets`); ``None``:
+    #: offsets as the model gives them.
+    offset_direction: Optional[Tuple[float, float]] = None
 
 
 def run_tile(source: RasterSource, model: Predictor, job: TileJob, params: PostParams) -> TileBuildings:
@@ -401,10 +406,13 @@ def _filter(det: TileDetections, job: TileJob, vmask: np.ndarray, params: PostPa
 
 def _vectorise(det: TileDetections, job: TileJob, params: PostParams, res: TileBuildings) -> None:
     roofs = masks_to_polygons(det.roof_masks, det.boxes, params.mask_threshold)
+    offsets = det.offsets.astype(np.float64)
+    if params.offset_direction is not None and len(offsets):
+        offsets = project_offsets(offsets, params.offset_direction)
     if params.footprint_source == "rofe":
         feet = masks_to_polygons(det.footprint_masks, det.boxes, params.mask_threshold)
     elif params.footprint_source == "roof_offset":
-        feet = list(translate(roofs, -det.offsets.astype(np.float64)))
+        feet = list(translate(roofs, -offsets))
     elif params.footprint_source == "roof_height":
         feet = list(roofs)  # the roof outline; shifted once the image's view is known (api)
     else:
@@ -420,7 +428,7 @@ def _vectorise(det: TileDetections, job: TileJob, params: PostParams, res: TileB
     res.roofs = list(tile_to_source([roofs[k] for k in ok], col, row, sx, sy))
     res.scores = det.scores[ok].astype(np.float64)
     res.heights = det.heights[ok].astype(np.float64)
-    res.offsets_model = det.offsets[ok].astype(np.float64)
+    res.offsets_model = offsets[ok]
     res.offsets_src = res.offsets_model * np.array([sx, sy])
 
 

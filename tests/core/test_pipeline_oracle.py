@@ -76,6 +76,35 @@ def test_roof_height_footprints(tmp_path, crs, gsd):
     assert np.allclose(res.buildings["height_geom_m"], res.buildings["height_m"], rtol=1e-3)
 
 
+class CrossViewOracle(Oracle):
+    """The oracle with every offset wrong by ``cross`` tile pixels across its own direction."""
+
+    cross = 6.0
+
+    def predict(self, image, job):
+        det = super().predict(image, job)
+        o = det.offsets.astype(np.float64)
+        n = np.hypot(o[:, 0], o[:, 1])[:, None].clip(1e-9)
+        det.offsets = (o + self.cross * np.stack([-o[:, 1], o[:, 0]], 1) / n).astype(np.float32)
+        return det
+
+
+@pytest.mark.parametrize("name", ["utm_rgb8_same_gsd", "utm_finer_gsd"])
+def test_metadata_view_gives_the_offset_direction(tmp_path, name):
+    # roof_offset footprints: with the image's view metadata (angle_mode auto) the offsets are projected
+    # onto its direction and the cross-view error goes; with predicted angles it stays in the footprints
+    truth = write_scene(tmp_path / f"{name}.tif", off_nadir_deg=35.0, **VARIANTS[name])
+    kw = dict(footprint_source="roof_offset", tolerance_m=0.5, min_area_m2=1.0)
+    res = reconstruct(truth.path, CrossViewOracle(truth), **kw)
+    assert res.run["parameters"]["offsets_projected_onto"] == "metadata view"
+    _check(res, truth)
+    raw = reconstruct(truth.path, CrossViewOracle(truth), angle_mode="predicted", **kw)
+    assert raw.run["parameters"]["offsets_projected_onto"] is None
+    b = raw.buildings
+    ious = match_ious(b.geometry, truth.footprints_map(), b.crs, raw.metric_crs, truth.crs)
+    assert ious.max() < 0.95, ious
+
+
 def test_roof_height_needs_view_angles(tmp_path):
     truth = write_scene(tmp_path / "a.tif", tags=False, seed=5)
     oracle = Oracle(truth, modules={"pbc": False, "rofe": True, "height": True})

@@ -106,3 +106,19 @@ def test_view_geometry_record():
     assert np.hypot(*v) == pytest.approx(20 * math.tan(math.radians(30)) / 0.5)
     assert float(view.height_m(v)) == pytest.approx(20.0)
     assert view.offset_unit == pytest.approx((math.sqrt(0.5), math.sqrt(0.5)))
+
+
+@given(heights, gsds, off_nadirs, angles, st.floats(-40.0, 40.0))
+def test_project_offsets_removes_the_cross_view_error(h, gsd, theta, phi, cross):
+    # an offset with an error across the view direction comes back as the true one (eq. 1: one
+    # direction per image); the direction need not be unit length
+    view = g.ViewGeometry(theta, phi, gsd)
+    true = view.offset_px(h)
+    u = np.array(view.offset_unit)
+    noisy = true + cross * np.array([-u[1], u[0]])
+    np.testing.assert_allclose(g.project_offsets(noisy, 3.0 * u)[0], true, atol=1e-6)
+
+
+def test_project_offsets_clamps_roofs_leaning_against_the_view():
+    out = g.project_offsets([[-5.0, 1.0], [4.0, 3.0]], (1.0, 0.0))
+    np.testing.assert_allclose(out, [[0.0, 0.0], [4.0, 0.0]])
