@@ -26,7 +26,9 @@ images the layer also has a ``height`` field (metres). Nothing else: no roofs, n
 4. ``evaluate``: ``benchmarks/accuracy.py`` on held-out images of the domain (seeds from 900000, the
    issue-17 "outside" split: ``--gsd 0.3 --size 768 --bands pan --dtype uint16 --off-nadir 40,45``) for
    the default and every fine-tuned ``model.onnx``, each at its own default settings (a fine-tuned model
-   keeps its base's: TTA, footprint source, threshold).
+   keeps its base's: TTA, footprint source, threshold) and ``--angle-mode`` (default ``auto``, the core's:
+   the images' view metadata gives the angles and the offsets' direction; ``predicted`` scores as the
+   runs before 2026-12-21 did), into ``OUT/eval_auto`` or ``OUT/eval``.
 5. ``OUT/results.json`` and the markdown ``--doc``: strict F1, EPE, height MAE, angle MAE per run, mean
    and spread (half the range) per arm over the seeds, and the change against the default.
 
@@ -276,7 +278,14 @@ def held_out_args(args) -> List[str]:
     return [
         "--gsd", str(DOMAIN["gsd_m"]), "--size", str(DOMAIN["size"]), "--bands", DOMAIN["bands"],
         "--dtype", DOMAIN["dtype"], "--off-nadir", f"{lo:g},{hi:g}", "--scenes", str(args.scenes),
+        "--angle-mode", args.angle_mode,
     ]  # fmt: skip
+
+
+def eval_dir(out: Path, args) -> Path:
+    """Where the held-out scores of ``--angle-mode`` go (``eval``: ``predicted``, as runs before
+    2026-12-21 scored; ``eval_auto``: the core's default)."""
+    return out / ("eval" if args.angle_mode == "predicted" else f"eval_{args.angle_mode}")
 
 
 def models(out: Path, args) -> Dict[str, tuple]:
@@ -290,7 +299,7 @@ def models(out: Path, args) -> Dict[str, tuple]:
 def stage_evaluate(out: Path, args) -> Dict[str, Dict[str, Any]]:
     jobs, targets = [], []
     for name, (model, extra) in models(out, args).items():
-        target = out / "eval" / f"{name.replace('/', '_')}.json"
+        target = eval_dir(out, args) / f"{name.replace('/', '_')}.json"
         if target.is_file():
             continue
         cmd = [sys.executable, str(HERE / "accuracy.py"), *held_out_args(args), *extra, "--json", str(target)]
@@ -302,7 +311,8 @@ def stage_evaluate(out: Path, args) -> Dict[str, Dict[str, Any]]:
         targets.append(target)
     _parallel(jobs, args.parallel)
     return {
-        n: json.loads((out / "eval" / f"{n.replace('/', '_')}.json").read_text()) for n in models(out, args)
+        n: json.loads((eval_dir(out, args) / f"{n.replace('/', '_')}.json").read_text())
+        for n in models(out, args)
     }
 
 
@@ -390,7 +400,8 @@ def write_doc(path: Path, data: Dict[str, Any], summary: Dict[str, Any], args, m
         + ".",
         "",
         f"**Held-out**: {args.scenes} images of the domain (seeds from 900000, never trained on), through "
-        "`benchmarks/accuracy.py` (the core's pipeline), each model at its default settings.",
+        "`benchmarks/accuracy.py` (the core's pipeline), each model at its default settings, "
+        f"`--angle-mode {args.angle_mode}`.",
         "",
         "## Per run",
         "",
@@ -432,6 +443,14 @@ def main(argv=None) -> int:
     )
     p.add_argument("--scenes", type=int, default=12, help="held-out images of the domain")
     p.add_argument("--base", default="default", help="--from of the fine-tuning runs")
+    p.add_argument(
+        "--angle-mode",
+        choices=["auto", "predicted"],
+        default="auto",
+        help="image angles of the held-out runs: auto (the core's default: the images' view metadata, "
+        "which also gives the offsets their direction) or predicted (the model's, as runs before "
+        "2026-12-21 scored)",
+    )
     p.add_argument("--parallel", type=int, default=2, help="processes at a time")
     p.add_argument("--stop-after", choices=["data", "finetune", "evaluate"], default=None)
     p.add_argument("--doc", default=None, help="markdown report to write")
