@@ -62,7 +62,8 @@ def test_offset_error_of_the_reconstruct_output(tmp_path):
     from mlsbrn_geo.api import reconstruct
 
     scene = write_scene(tmp_path / "scene.tif", size=300, n=3)
-    result = reconstruct(scene.path, fixture_onnx(tmp_path / "m.onnx"), threads=1)
+    # predicted angles: the model's offsets as they are (metadata angles would project them onto the view)
+    result = reconstruct(scene.path, fixture_onnx(tmp_path / "m.onnx"), threads=1, angle_mode="predicted")
     pred = tmp_path / "pred.gpkg"
     result.buildings.to_file(pred, layer="buildings", driver="GPKG")
     b = result.buildings
