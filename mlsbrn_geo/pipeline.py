@@ -129,8 +129,8 @@ def offset_direction(
         return None
     ux, uy = md.view.offset_unit
     dx, dy = ux / float(scale[0]), uy / float(scale[1])
-    n = math.hypot(dx, dy)
-    return (dx / n, dy / n) if n > 0 else None
+    n = math.hypot(dx, dy)  # > 0: a unit vector over finite positive scales
+    return (dx / n, dy / n)
 
 
 def tile_settings(

@@ -254,8 +254,10 @@ class TileBuildings:
             (``space is Space.SOURCE``), or in the work CRS with regularised footprints once
             :func:`mlsbrn_geo.buildings.finalise_tile` has made the work-space record (``Space.WORK``).
         scores: ``[N]``; heights: ``[N]`` predicted metres.
-        offsets_model: ``[N, 2]`` roof - footprint in model pixels (model GSD, used for heights).
-        offsets_src: ``[N, 2]`` the same in source pixels.
+        offsets_model: ``[N, 2]`` roof - footprint in model pixels (model GSD) as the model predicted
+            them (what the predicted view is estimated from).
+        offsets_src: ``[N, 2]`` the offsets the footprints use, in source pixels: the model's, projected
+            onto the view direction when ``PostParams.offset_direction`` gives one.
         off_nadir_tan, offset_angle_sincos: the tile's PBC prediction (tile axes); ``n_detections``
             is the tile's detection count (see :func:`image_angles` for the tiles' weights).
         reg_status, anchors_px: (work space) regularisation status and ``[N, 2]`` footprint centroids
@@ -428,8 +430,8 @@ def _vectorise(det: TileDetections, job: TileJob, params: PostParams, res: TileB
     res.roofs = list(tile_to_source([roofs[k] for k in ok], col, row, sx, sy))
     res.scores = det.scores[ok].astype(np.float64)
     res.heights = det.heights[ok].astype(np.float64)
-    res.offsets_model = offsets[ok]
-    res.offsets_src = res.offsets_model * np.array([sx, sy])
+    res.offsets_model = det.offsets[ok].astype(np.float64)  # the model's own, for the predicted view
+    res.offsets_src = offsets[ok] * np.array([sx, sy])
 
 
 # ----------------------------------------------------------------------------------------------------
@@ -444,7 +446,7 @@ class MergedBuildings:
     Attributes:
         footprints, roofs: shapely Polygons (the tiles' space: work CRS in a run).
         scores, heights: ``[N]``; offsets_model, offsets_src: ``[N, 2]`` roof - footprint in model and
-            source pixels; tile: ``[N]`` the tile each came from.
+            source pixels (as in :class:`TileBuildings`); tile: ``[N]`` the tile each came from.
         reg_status, anchors_px: (work space) regularisation status and ``[N, 2]`` footprint centroids
             in source pixels; empty for source-space tiles.
     """

@@ -105,6 +105,16 @@ def test_metadata_view_gives_the_offset_direction(tmp_path, name):
     assert ious.max() < 0.95, ious
 
 
+def test_the_predicted_view_keeps_the_models_own_offsets(tmp_path):
+    # a model without PBC heads: its predicted angle comes from its offsets, which the metadata view must
+    # not have turned first, or the angle check would always agree with the metadata
+    truth = write_scene(tmp_path / "a.tif", off_nadir_deg=35.0, seed=6)
+    mods = {"roof_mask": True, "offset": True, "rofe": True, "height": True, "pbc": False}
+    res = reconstruct(truth.path, CrossViewOracle(truth, modules=mods), footprint_source="roof_offset")
+    assert res.run["parameters"]["offsets_projected_onto"] == "metadata view"
+    assert res.run["angle_check"]["offset_angle_diff_deg"] > 3.0, res.run["angle_check"]
+
+
 def test_roof_height_needs_view_angles(tmp_path):
     truth = write_scene(tmp_path / "a.tif", tags=False, seed=5)
     oracle = Oracle(truth, modules={"pbc": False, "rofe": True, "height": True})
