@@ -18,7 +18,8 @@ images the layer also has a ``height`` field (metres). Nothing else: no roofs, n
    only the ROFE head trains); ``xn_img`` (X^N layers prepared with ``--offsets-from-image``: each roof
    found in the image along its view, :mod:`mlsbrn_geo.roof_search`, so the tiles are pseudo-X^OH with
    ignore regions where no roof was placed; the user still gives only footprints, the image and its view
-   metadata do the rest); ``xn_img_lr`` (the same, lr 0.0005); ``xh_img`` (the images with heights
+   metadata do the rest); ``xn_img_lr`` (the same, lr 0.0005); ``xn_img_h4`` (the same, the height loss
+   weighted 4 instead of the base's 32, so that the detector's terms lead the gradient); ``xh_img`` (the images with heights
    prepared with ``--height-field height``, so their view gives every offset (X^OH), the others as in
    ``xn_img``); ``xoh_true`` (every image with every true height and the view's offsets: the bound that
    labels can give). One torch thread per run, ``--parallel`` runs at a time; a rerun skips
@@ -57,9 +58,13 @@ HERE = Path(__file__).resolve().parent
 #: The target domain: generator settings outside the default's training ranges.
 DOMAIN = {"gsd_m": 0.3, "size": 768, "bands": "pan", "dtype": "uint16", "off_nadir": (40.0, 45.0)}
 TRAIN_FIRST_SEED = 700_000
-ARMS = ("xn", "xn_xh", "xn_rofe", "xn_img", "xn_img_lr", "xh_img", "xoh_true")
+ARMS = ("xn", "xn_xh", "xn_rofe", "xn_img", "xn_img_lr", "xn_img_h4", "xh_img", "xoh_true")
 #: Extra ``finetune`` arguments per arm (``xn_rofe``: X^N only, and only the head X^N supervises trains).
-ARM_ARGS = {"xn_rofe": ["--train-only", "roi_heads.rofe_head"], "xn_img_lr": ["--lr", "0.0005"]}
+ARM_ARGS = {
+    "xn_rofe": ["--train-only", "roi_heads.rofe_head"],
+    "xn_img_lr": ["--lr", "0.0005"],
+    "xn_img_h4": ["--loss-weight", "height=4"],
+}
 ARM_LABEL = {
     "default": "default (no fine-tuning)",
     "default_rofe": "default, ROFE footprints",
@@ -68,13 +73,14 @@ ARM_LABEL = {
     "xn_rofe": "fine-tuned, X^N only, ROFE head only",
     "xn_img": "fine-tuned, X^N only, roofs found in the image (pseudo X^OH)",
     "xn_img_lr": "the same, lr 0.0005",
+    "xn_img_h4": "the same, height loss weight 4 (not 32)",
     "xh_img": "fine-tuned, heights on 30 % (X^OH from the view), roofs found in the image on the rest",
     "xoh_true": "fine-tuned, true X^OH (every height known, offsets from the view): the bound",
 }
 
 
-#: Arms with data of their own (the others train on another arm's: ``xn_rofe`` on ``xn``'s, ``xn_img_lr`` on
-#: ``xn_img``'s).
+#: Arms with data of their own (the others train on another arm's: ``xn_rofe`` on ``xn``'s, ``xn_img_lr`` and
+#: ``xn_img_h4`` on ``xn_img``'s).
 DATA_ARMS = ("xn", "xn_xh", "xn_img", "xh_img", "xoh_true")
 
 
@@ -85,7 +91,7 @@ def dataset_level(arm: str, has_heights: bool) -> str:
     ``truth.geojson``)."""
     if arm == "xoh_true" or (arm == "xh_img" and has_heights):
         return "T"
-    if arm in ("xn_img", "xn_img_lr", "xh_img"):
+    if arm in ("xn_img", "xn_img_lr", "xn_img_h4", "xh_img"):
         return "I"
     return "H" if arm == "xn_xh" and has_heights else "N"
 

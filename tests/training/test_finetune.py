@@ -86,6 +86,8 @@ def test_finetune_writes_model_with_base_and_dataset(prepared, capsys):
             "--quiet",
             "--batch-size",
             "1",
+            "--loss-weight",
+            "height=4",
         ]
     )
     out = capsys.readouterr().out
@@ -99,6 +101,10 @@ def test_finetune_writes_model_with_base_and_dataset(prepared, capsys):
     assert tr["dataset"]["path"] == str(d / "ds") and tr["dataset"]["train_tiles"] == rep.train_tiles
     assert tr["data"] == "coco" and tr["steps"] == 3 and meta["gsd_m"] == 0.5
     res = json.loads((run / "finetune.json").read_text())
+    # the loss weight given replaced the base's, the others are the base's
+    base_weights = torch.load(d / "base" / "last.pt", weights_only=False)["config"]["model"]["loss_weights"]
+    assert res["options"]["loss_weights"] == {**base_weights, "height": 4.0} and base_weights["height"] != 4.0
+    assert json.loads((run / "config.json").read_text())["model"]["loss_weights"]["height"] == 4.0
     for when in ("before", "after"):
         assert 0.0 <= res[when]["strict"]["f1"] <= 1.0
     # the weights moved from the base's
@@ -146,6 +152,17 @@ def test_finetune_clear_errors(prepared, tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "--from RUN/last.pt" in err[0] and "--config" in err[0]
     assert not (tmp_path / "r").exists()
+    # a loss weight that does not exist, or is not NAME=W, or not a number >= 0: one line, nothing written
+    for item, says in [
+        ("hieght=4", "no such loss weight; use one of rpn, height,"),
+        ("height", "write NAME=W"),
+        ("height=-1", "give a finite weight >= 0"),
+        ("height=much", "not a number"),
+    ]:
+        code = train_main(["finetune", str(d / "ds"), "--out", str(tmp_path / "r"), "--loss-weight", item])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and says in err[0], (item, err)
+        assert not (tmp_path / "r").exists()
     if not torch.cuda.is_available():
         with pytest.raises(InputError, match="CUDA is not available"):
             finetune(d / "ds", tmp_path / "r", base=d / "base" / "last.pt", steps=1, device="cuda")
@@ -294,3 +311,7 @@ def test_finetune_trains_the_loss_terms_of_the_heads_inference_uses():
     m.offset_field, m.offset_field_rois = True, True
     ft = finetune_config(cfg, Path("ds"), meta, steps=10)
     assert set(ft.loss_terms) == set(LOSS_TERMS) - {"offset", "offset_angle"}
+    # loss weights over the base's: the fine-tuning config's only, the base's config stays as it was
+    ft = finetune_config(cfg, Path("ds"), meta, steps=10, loss_weights={"height": 4, "rofe": "2.5"})
+    assert ft.model.loss_weights.weight_of("height") == 4.0 and ft.model.loss_weights.rofe == 2.5
+    assert cfg.model.loss_weights.height == 32.0 and ft.model.loss_weights.box == cfg.model.loss_weights.box

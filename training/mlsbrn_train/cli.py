@@ -9,7 +9,7 @@ import argparse
 import json
 import sys
 from pathlib import Path
-from typing import List, Optional
+from typing import Dict, List, Optional, Sequence
 
 from mlsbrn_geo.cli import run_command
 from mlsbrn_geo.contract import MODEL_FOOTPRINT_SOURCES, MODEL_TTA_CHOICES
@@ -110,6 +110,17 @@ def _cmd_split(args) -> int:
     return 0
 
 
+def _loss_weights(items: Sequence[str]) -> Dict[str, str]:
+    """``--loss-weight NAME=W`` items -> {NAME: W} (the values are checked by the fine-tuning)."""
+    out: Dict[str, str] = {}
+    for item in items:
+        name, sep, value = item.partition("=")
+        if not sep or not name.strip() or not value.strip():
+            raise InputError(f"--loss-weight {item}: write NAME=W, e.g. height=4")
+        out[name.strip()] = value.strip()
+    return out
+
+
 def _cmd_finetune(args) -> int:
     from .finetune import finetune
 
@@ -128,6 +139,7 @@ def _cmd_finetune(args) -> int:
         overwrite=args.overwrite,
         progress=not args.quiet,
         train_only=args.train_only,
+        loss_weights=_loss_weights(args.loss_weight),
     )
     print(res.table())
     print(
@@ -313,6 +325,13 @@ def build_parser() -> argparse.ArgumentParser:
         default=(),
         metavar="PREFIX",
         help="train only these modules (e.g. roi_heads.rofe_head), the rest stays the base's",
+    )
+    f.add_argument(
+        "--loss-weight",
+        action="append",
+        default=[],
+        metavar="NAME=W",
+        help="a loss weight over the base's, e.g. height=4 (names: the config's loss_weights; repeatable)",
     )
     f.add_argument("--no-eval", action="store_true", help="skip the validation metrics before and after")
     f.add_argument("--overwrite", action="store_true", help="replace RUN/model.onnx")

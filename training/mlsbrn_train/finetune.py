@@ -21,7 +21,7 @@ import json
 import math
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Dict, List, Optional, Sequence, Union
+from typing import Any, Dict, List, Mapping, Optional, Sequence, Union
 
 from mlsbrn_geo.errors import InputError, OutputError
 from mlsbrn_geo.io_atomic import atomic_path
@@ -320,9 +320,31 @@ def _has_level(meta: Dict[str, Any], level: str) -> bool:
     return int(((meta.get("tile_levels") or {}).get("train") or {}).get(level, 0)) > 0
 
 
+def loss_weight_overrides(weights: Optional[Mapping[str, float]]) -> Dict[str, float]:
+    """``weights`` (a :class:`mlsbrn_train.config.LossWeights` field name -> weight) checked: known names,
+    finite numbers >= 0. An :class:`InputError` names the bad entry and the valid names."""
+    from dataclasses import fields
+
+    from .config import LossWeights
+
+    names = [f.name for f in fields(LossWeights)]
+    out: Dict[str, float] = {}
+    for name, value in (weights or {}).items():
+        if name not in names:
+            raise InputError(f"--loss-weight {name}: no such loss weight; use one of {', '.join(names)}")
+        try:
+            w = float(value)
+        except (TypeError, ValueError):
+            raise InputError(f"--loss-weight {name}={value}: not a number") from None
+        if not math.isfinite(w) or w < 0:
+            raise InputError(f"--loss-weight {name}={value}: give a finite weight >= 0")
+        out[name] = w
+    return out
+
+
 def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, **opts: Any):
     """The base's config turned into a fine-tuning config on ``dataset`` (every level; the loss terms of
-    the heads its inference uses)."""
+    the heads its inference uses; the base's loss weights with ``opts["loss_weights"]`` over them)."""
     from .config import LOSS_TERMS, SensorConfig, inference_loss_terms, validate
 
     cfg = copy.deepcopy(base_cfg)
@@ -339,6 +361,8 @@ def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, *
     terms = inference_loss_terms(cfg.model)
     cfg.loss_terms = () if set(terms) == set(LOSS_TERMS) else terms
     cfg.train_only = tuple(opts.get("train_only") or ())
+    for name, w in loss_weight_overrides(opts.get("loss_weights")).items():
+        setattr(cfg.model.loss_weights, name, w)
     s = cfg.schedule
     s.steps = int(steps)
     s.lr = float(opts.get("lr") or 0.002)
@@ -367,6 +391,7 @@ def finetune(
     overwrite: bool = False,
     progress: bool = True,
     train_only: Sequence[str] = (),
+    loss_weights: Optional[Mapping[str, float]] = None,
 ) -> FinetuneResult:
     """Fine-tune ``base`` on a ``mlsbrn prepare`` dataset into ``out`` and export ``out/model.onnx``.
 
@@ -383,6 +408,8 @@ def finetune(
         train_only: module prefixes that train (e.g. ``roi_heads.rofe_head``); the rest stays the base's
             (default: every part). With footprints only (X^N) just the ROFE head is supervised, and training
             the shared trunk through it alone moves the detector that nothing else holds in place.
+        loss_weights: loss weights over the base's (:class:`mlsbrn_train.config.LossWeights` names, e.g.
+            ``{"height": 4.0}``; default: the base's).
         evaluate: measure the base and the result on the dataset's ``val.json`` (the checkpoints through the
             core's pipeline, :func:`mlsbrn_train.evaluate.evaluate_model`, score >= 0.4).
 
@@ -397,6 +424,7 @@ def finetune(
 
     if int(steps) < 1:
         raise InputError(f"--steps {steps}: give at least 1")
+    loss_weight_overrides(loss_weights)  # a bad name or value stops before anything is written
     if str(device).startswith("cuda") and not torch.cuda.is_available():
         raise InputError("--device cuda requested but CUDA is not available; use --device cpu")
     sources = [dataset] if isinstance(dataset, (str, Path)) else list(dataset)
@@ -420,7 +448,15 @@ def finetune(
         "spec": str(base),
     }
     cfg = finetune_config(
-        base_cfg, ds, meta, steps, lr=lr, batch_size=batch_size, seed=seed, train_only=train_only
+        base_cfg,
+        ds,
+        meta,
+        steps,
+        lr=lr,
+        batch_size=batch_size,
+        seed=seed,
+        train_only=train_only,
+        loss_weights=loss_weights,
     )
     cfg.init_from = str(ckpt_in)
     val = ds / "val.json"
@@ -477,6 +513,7 @@ def finetune(
             "seed": seed,
             "train_only": list(train_only),
             "loss_terms": list(cfg.loss_terms),
+            "loss_weights": asdict(cfg.model.loss_weights),
             "evaluate": bool(evaluate),
             "device": device,
         },
