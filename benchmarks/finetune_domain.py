@@ -57,6 +57,16 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 #: The target domain: generator settings outside the default's training ranges.
 DOMAIN = {"gsd_m": 0.3, "size": 768, "bands": "pan", "dtype": "uint16", "off_nadir": (40.0, 45.0)}
+#: ``--bands``: the sensor look of the domain (``rgb``: the same geometry in 8-bit colour, to tell what the
+#: panchromatic look costs from what the GSD and view cost)
+LOOKS = {"pan": {"bands": "pan", "dtype": "uint16"}, "rgb": {"bands": "rgb", "dtype": "uint8"}}
+
+
+def domain(args) -> Dict[str, Any]:
+    """The generator settings of the run's domain: :data:`DOMAIN` in the ``--bands`` look."""
+    return {**DOMAIN, **LOOKS[getattr(args, "bands", "pan")]}
+
+
 TRAIN_FIRST_SEED = 700_000
 ARMS = ("xn", "xn_xh", "xn_rofe", "xn_img", "xn_img_lr", "xn_img_h4", "xh_img", "xoh_true")
 #: Extra ``finetune`` arguments per arm (``xn_rofe``: X^N only, and only the head X^N supervises trains).
@@ -102,8 +112,9 @@ def heights_images(n: int, share: float, seed: int = 0) -> List[int]:
     return sorted(np.random.default_rng(seed).permutation(n)[:k].tolist())
 
 
-def make_image(i: int, out: str, with_heights: bool) -> str:
-    """Render training image ``i`` of the domain and write it as a user has it (GeoTIFF + GeoJSON)."""
+def make_image(i: int, out: str, with_heights: bool, look: str = "pan") -> str:
+    """Render training image ``i`` of the domain (in ``look``, a :data:`LOOKS` key) and write it as a user
+    has it (GeoTIFF + GeoJSON)."""
     import geopandas as gpd
     from shapely import affinity
 
@@ -123,8 +134,8 @@ def make_image(i: int, out: str, with_heights: bool) -> str:
         style=STYLES[i % len(STYLES)],
         gsd_m=DOMAIN["gsd_m"],
         off_nadir_deg=float(rng.uniform(*DOMAIN["off_nadir"])),
-        bands=DOMAIN["bands"],
-        dtype=DOMAIN["dtype"],
+        bands=LOOKS[look]["bands"],
+        dtype=LOOKS[look]["dtype"],
     )
     scene = render_scene(spec)
     if not (folder / "image.tif").is_file():
@@ -175,11 +186,20 @@ def _pool(parallel: int):
     return ProcessPoolExecutor(max_workers=max(1, parallel))
 
 
-def stage_data(out: Path, n: int, share: float, parallel: int) -> Dict[str, Any]:
+def stage_data(out: Path, n: int, share: float, parallel: int, look: str = "pan") -> Dict[str, Any]:
     with_h = set(heights_images(n, share))
+    marker = out / "look.txt"  # one look per work folder: its images, datasets and runs belong to it
+    if marker.is_file() and marker.read_text().strip() != look:
+        raise SystemExit(
+            f"{out} holds {marker.read_text().strip()} images; give --bands {marker.read_text().strip()} or another --out"
+        )
+    if not marker.is_file() and not (out / "images").exists():
+        marker.write_text(look + "\n")
     t0 = time.perf_counter()
     with _pool(parallel) as ex:
-        folders = list(ex.map(make_image, range(n), [str(out)] * n, [i in with_h for i in range(n)]))
+        folders = list(
+            ex.map(make_image, range(n), [str(out)] * n, [i in with_h for i in range(n)], [look] * n)
+        )
     t1 = time.perf_counter()
     with _pool(parallel) as ex:
         reports = list(ex.map(prepare_image, folders, [str(out)] * n, [i in with_h for i in range(n)]))
@@ -280,10 +300,11 @@ def stage_finetune(out: Path, args) -> Dict[str, float]:
 
 
 def held_out_args(args) -> List[str]:
-    lo, hi = DOMAIN["off_nadir"]
+    dom = domain(args)
+    lo, hi = dom["off_nadir"]
     return [
-        "--gsd", str(DOMAIN["gsd_m"]), "--size", str(DOMAIN["size"]), "--bands", DOMAIN["bands"],
-        "--dtype", DOMAIN["dtype"], "--off-nadir", f"{lo:g},{hi:g}", "--scenes", str(args.scenes),
+        "--gsd", str(dom["gsd_m"]), "--size", str(dom["size"]), "--bands", dom["bands"],
+        "--dtype", dom["dtype"], "--off-nadir", f"{lo:g},{hi:g}", "--scenes", str(args.scenes),
         "--angle-mode", args.angle_mode,
     ]  # fmt: skip
 
@@ -390,7 +411,9 @@ def write_doc(path: Path, data: Dict[str, Any], summary: Dict[str, Any], args, m
         f"Machine: {platform.node()}, {os.cpu_count()} CPUs, {platform.python_version()}; one torch thread per "
         f"fine-tuning run, {args.parallel} at a time. Base: `{args.base}`.",
         "",
-        "**Domain** (outside the default's training ranges): 0.3 m panchromatic uint16 (11-bit), 768 px, "
+        "**Domain** (outside the default's training ranges): 0.3 m "
+        + ("panchromatic uint16 (11-bit)" if domain(args)["bands"] == "pan" else "RGB uint8")
+        + ", 768 px, "
         "off-nadir 40-45 deg, styles suburb / midrise / highrise / mixed.",
         "",
         f"**What the user gives `prepare`**: {data['images']} images (seeds from {TRAIN_FIRST_SEED}) with their "
@@ -457,13 +480,20 @@ def main(argv=None) -> int:
         "which also gives the offsets their direction) or predicted (the model's, as runs before "
         "2026-12-21 scored)",
     )
+    p.add_argument(
+        "--bands",
+        choices=sorted(LOOKS),
+        default="pan",
+        help="the domain's look: pan (one 11-bit band, the issue-18 domain) or rgb (8-bit colour, the same "
+        "geometry); one look per --out",
+    )
     p.add_argument("--parallel", type=int, default=2, help="processes at a time")
     p.add_argument("--stop-after", choices=["data", "finetune", "evaluate"], default=None)
     p.add_argument("--doc", default=None, help="markdown report to write")
     args = p.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    data = stage_data(out, args.images, args.heights_share, args.parallel)
+    data = stage_data(out, args.images, args.heights_share, args.parallel, args.bands)
     if args.stop_after == "data":
         return 0
     stage_finetune(out, args)
@@ -475,7 +505,13 @@ def main(argv=None) -> int:
         return 0
     evals = stage_evaluate(out, args)
     summary = summarise(evals, args)
-    result = {"domain": DOMAIN, "data": data, "minutes": minutes, "summary": summary, "argv": sys.argv[1:]}
+    result = {
+        "domain": domain(args),
+        "data": data,
+        "minutes": minutes,
+        "summary": summary,
+        "argv": sys.argv[1:],
+    }
     (out / "results.json").write_text(json.dumps(result, indent=2))
     print(json.dumps(summary, indent=2))
     if args.doc:
