@@ -315,3 +315,6 @@ def test_finetune_trains_the_loss_terms_of_the_heads_inference_uses():
     ft = finetune_config(cfg, Path("ds"), meta, steps=10, loss_weights={"height": 4, "rofe": "2.5"})
     assert ft.model.loss_weights.weight_of("height") == 4.0 and ft.model.loss_weights.rofe == 2.5
     assert cfg.model.loss_weights.height == 32.0 and ft.model.loss_weights.box == cfg.model.loss_weights.box
+    # a weight of a term this fine-tune does not train (the RoI offset head: the field gives the offsets)
+    with pytest.warns(UserWarning, match="does not train offset"):
+        finetune_config(cfg, Path("ds"), meta, steps=10, loss_weights={"offset": 4})
