@@ -64,7 +64,7 @@ LOOKS = {"pan": {"bands": "pan", "dtype": "uint16"}, "rgb": {"bands": "rgb", "dt
 
 def domain(args) -> Dict[str, Any]:
     """The generator settings of the run's domain: :data:`DOMAIN` in the ``--bands`` look."""
-    return {**DOMAIN, **LOOKS[getattr(args, "bands", "pan")]}
+    return {**DOMAIN, **LOOKS[args.bands]}
 
 
 TRAIN_FIRST_SEED = 700_000
@@ -89,9 +89,10 @@ ARM_LABEL = {
 }
 
 
-#: Arms with data of their own (the others train on another arm's: ``xn_rofe`` on ``xn``'s, ``xn_img_lr`` and
-#: ``xn_img_h4`` on ``xn_img``'s).
-DATA_ARMS = ("xn", "xn_xh", "xn_img", "xh_img", "xoh_true")
+#: Arms that train on another arm's data (the same datasets, other ``finetune`` arguments).
+DATA_OF = {"xn_rofe": "xn", "xn_img_lr": "xn_img", "xn_img_h4": "xn_img"}
+#: Arms with data of their own.
+DATA_ARMS = tuple(a for a in ARMS if a not in DATA_OF)
 
 
 def dataset_level(arm: str, has_heights: bool) -> str:
@@ -99,9 +100,10 @@ def dataset_level(arm: str, has_heights: bool) -> str:
     heights (``has_heights``) or not: ``N`` footprints only, ``H`` + heights, ``I`` roofs found in the
     image, ``T`` every height with the view's offsets (a layer with heights gives the same as
     ``truth.geojson``)."""
+    arm = DATA_OF.get(arm, arm)
     if arm == "xoh_true" or (arm == "xh_img" and has_heights):
         return "T"
-    if arm in ("xn_img", "xn_img_lr", "xn_img_h4", "xh_img"):
+    if arm in ("xn_img", "xh_img"):
         return "I"
     return "H" if arm == "xn_xh" and has_heights else "N"
 
@@ -189,12 +191,11 @@ def _pool(parallel: int):
 def stage_data(out: Path, n: int, share: float, parallel: int, look: str = "pan") -> Dict[str, Any]:
     with_h = set(heights_images(n, share))
     marker = out / "look.txt"  # one look per work folder: its images, datasets and runs belong to it
-    if marker.is_file() and marker.read_text().strip() != look:
-        raise SystemExit(
-            f"{out} holds {marker.read_text().strip()} images; give --bands {marker.read_text().strip()} or another --out"
-        )
-    if not marker.is_file() and not (out / "images").exists():
-        marker.write_text(look + "\n")
+    # a folder from before --bands has pan images and no marker
+    held = marker.read_text().strip() if marker.is_file() else "pan" if (out / "images").exists() else look
+    if held != look:
+        raise SystemExit(f"{out} holds {held} images; give --bands {held} or another --out")
+    marker.write_text(look + "\n")
     t0 = time.perf_counter()
     with _pool(parallel) as ex:
         folders = list(

@@ -66,6 +66,14 @@ TERM_WEIGHTS: Dict[str, str] = {
 }
 
 
+def terms_weighed_by(weight: str) -> Tuple[str, ...]:
+    """The loss terms a :class:`LossWeights` field changes: those it weighs (:data:`TERM_WEIGHTS`), and
+    for ``angle_norm`` (lambda1, inside the offset-angle loss) ``offset_angle``."""
+    if weight == "angle_norm":
+        return ("offset_angle",)
+    return tuple(t for t, w in TERM_WEIGHTS.items() if w == weight)
+
+
 @dataclass
 class ModelConfig:
     """Network. Defaults are the small CPU configuration; ``paper.yaml`` sets the reference values."""

@@ -346,7 +346,7 @@ def loss_weight_overrides(weights: Optional[Mapping[str, float]]) -> Dict[str, f
 def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, **opts: Any):
     """The base's config turned into a fine-tuning config on ``dataset`` (every level; the loss terms of
     the heads its inference uses; the base's loss weights with ``opts["loss_weights"]`` over them)."""
-    from .config import LOSS_TERMS, TERM_WEIGHTS, SensorConfig, inference_loss_terms, validate
+    from .config import LOSS_TERMS, SensorConfig, inference_loss_terms, terms_weighed_by, validate
 
     cfg = copy.deepcopy(base_cfg)
     cfg.name = f"{base_cfg.name}-finetune"
@@ -364,7 +364,7 @@ def finetune_config(base_cfg, dataset: Path, meta: Dict[str, Any], steps: int, *
     cfg.train_only = tuple(opts.get("train_only") or ())
     for name, w in loss_weight_overrides(opts.get("loss_weights")).items():
         setattr(cfg.model.loss_weights, name, w)
-        weighed = [t for t, n in TERM_WEIGHTS.items() if n == name] or ["offset_angle"]  # angle_norm
+        weighed = terms_weighed_by(name)
         if cfg.loss_terms and not set(weighed) & set(cfg.loss_terms):
             warnings.warn(
                 f"--loss-weight {name}: this fine-tune does not train {' or '.join(weighed)} (the base's "
