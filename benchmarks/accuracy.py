@@ -71,6 +71,9 @@ def main(argv=None) -> int:
         choices=TTA_CHOICES,
         help="test-time tile copies, see reconstruct (default: the model's)",
     )
+    p.add_argument(
+        "--min-height", type=float, default=None, help="see reconstruct (default: the core's, 4 m)"
+    )
     p.add_argument("--json", default=None, help="also write the result here")
     args = p.parse_args(argv)
 
@@ -95,6 +98,7 @@ def main(argv=None) -> int:
         angle_mode=args.angle_mode,
         footprint_source=args.footprint_source,
         score_threshold=args.score_threshold,
+        **({} if args.min_height is None else {"min_height_m": args.min_height}),
         tta=args.tta,
     )
     used_source = scores.footprint_source or args.footprint_source  # the run record's
@@ -112,6 +116,7 @@ def main(argv=None) -> int:
         "regularise": args.regularise,
         "footprint_source": used_source if args.footprint_source else f"{used_source} (the model's)",
         "angle_mode": args.angle_mode,
+        "min_height_m": args.min_height,
         "tta": used_tta if args.tta else f"{used_tta} (the model's)",
         "seconds": round(scores.seconds, 1),
         # overall, per_style; error_budget: recall at IoU 0.5 per true building: roofs, footprints with

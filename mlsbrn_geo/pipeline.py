@@ -119,6 +119,16 @@ def footprint_source(asked: Optional[str], meta: ModelMetadata) -> str:
     return source
 
 
+def min_offset_px(md: MetadataView, options: ReconstructOptions, scale: Sequence[float]) -> float:
+    """The shortest offset in tile pixels: the metadata view's offset of a ``min_height_m`` building,
+    when the run projects offsets onto that view (:func:`offset_direction`), else 0.
+    ``scale``: source pixels per model pixel (x, y)."""
+    if offset_direction(md, options, scale) is None:
+        return 0.0
+    dx, dy = np.asarray(md.view.offset_px(1.0), dtype=np.float64).reshape(2)
+    return float(options.min_height_m) * math.hypot(dx / float(scale[0]), dy / float(scale[1]))
+
+
 def offset_direction(
     md: MetadataView, options: ReconstructOptions, scale: Sequence[float]
 ) -> Optional[Tuple[float, float]]:
@@ -138,15 +148,17 @@ def tile_settings(
     meta: ModelMetadata,
     options: ReconstructOptions,
     direction: Optional[Tuple[float, float]] = None,
+    min_offset: float = 0.0,
 ) -> TileSettings:
-    """The per-tile settings: the options, completed by the model's metadata; ``direction``: see
-    :func:`offset_direction`."""
+    """The per-tile settings: the options, completed by the model's metadata; ``direction``,
+    ``min_offset``: see :func:`offset_direction` and :func:`min_offset_px`."""
     score = options.score_threshold if options.score_threshold is not None else meta.score_threshold
     post = PostParams(
         score_threshold=float(score),
         mask_threshold=float(meta.mask_threshold),
         footprint_source=footprint_source(options.footprint_source, meta),
         offset_direction=direction,
+        min_offset_px=float(min_offset),
     )
     if post.footprint_source == "roof_height" and not meta.module_on("height"):
         raise InputError(
@@ -202,7 +214,13 @@ def plan(source: RasterSource, meta: ModelMetadata, options: ReconstructOptions)
             "angle_mode='metadata' but the image has no usable view metadata (IMD, DIMAP, tags or "
             "IMAGE.view.json sidecar); pass off_nadir_deg and sensor_azimuth_deg (CLI: --off-nadir, --azimuth)"
         )
-    settings = tile_settings(source, meta, options, offset_direction(md, options, work.scale))
+    settings = tile_settings(
+        source,
+        meta,
+        options,
+        offset_direction(md, options, work.scale),
+        min_offset_px(md, options, work.scale),
+    )
     return RunPlan(tiles, overlap, work, settings, md, gsd)
 
 
@@ -399,6 +417,7 @@ def run_record(
             "score_threshold": post.score_threshold,
             "footprint_source": post.footprint_source,
             "offsets_projected_onto": "metadata view" if post.offset_direction is not None else None,
+            "min_offset_px": post.min_offset_px,
             "tta": outcome.tta,
         },
         "timings": outcome.timings,

@@ -335,6 +335,9 @@ class PostParams:
     #: the model's offsets are projected onto it (:func:`mlsbrn_geo.view.project_offsets`); ``None``:
     #: offsets as the model gives them.
     offset_direction: Optional[Tuple[float, float]] = None
+    #: With an ``offset_direction``: the shortest offset, tile px (the view's offset of the lowest
+    #: building, ``ReconstructOptions.min_height_m``); a shorter projected offset is lengthened to it.
+    min_offset_px: float = 0.0
 
 
 def run_tile(source: RasterSource, model: Predictor, job: TileJob, params: PostParams) -> TileBuildings:
@@ -410,7 +413,7 @@ def _vectorise(det: TileDetections, job: TileJob, params: PostParams, res: TileB
     roofs = masks_to_polygons(det.roof_masks, det.boxes, params.mask_threshold)
     offsets = det.offsets.astype(np.float64)
     if params.offset_direction is not None and len(offsets):
-        offsets = project_offsets(offsets, params.offset_direction)
+        offsets = project_offsets(offsets, params.offset_direction, params.min_offset_px)
     if params.footprint_source == "rofe":
         feet = masks_to_polygons(det.footprint_masks, det.boxes, params.mask_threshold)
     elif params.footprint_source == "roof_offset":

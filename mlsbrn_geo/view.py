@@ -68,16 +68,16 @@ def offset_from_height(
     return np.stack(np.broadcast_arrays(mag * np.cos(phi), mag * np.sin(phi)), axis=-1)
 
 
-def project_offsets(offset_px: ArrayLike, direction: Sequence[float]) -> np.ndarray:
+def project_offsets(offset_px: ArrayLike, direction: Sequence[float], min_length_px: float = 0.0) -> np.ndarray:
     """Offsets ``[n, 2]`` px projected onto the image's unit offset ``direction`` ``(dx, dy)``.
 
     Eq. (1): every roof of an image leans the same way, only the length is a building's own. Lengths
-    below 0 (a roof that would lean against the view) become 0.
+    below ``min_length_px`` (0: a roof that would lean against the view) become ``min_length_px``.
     """
     off = np.asarray(offset_px, dtype=np.float64).reshape(-1, 2)
     d = np.asarray(direction, dtype=np.float64).reshape(2)
     d = d / max(float(np.hypot(*d)), 1e-12)
-    return np.clip(off @ d, 0.0, None)[:, None] * d[None, :]
+    return np.clip(off @ d, max(0.0, float(min_length_px)), None)[:, None] * d[None, :]
 
 
 def offset_magnitude_px(height_m: ArrayLike, gsd_m: ArrayLike, off_nadir_deg: ArrayLike) -> np.ndarray:

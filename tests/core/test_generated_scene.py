@@ -48,7 +48,8 @@ def test_generated_scene_reproduced(tmp_path, spec_kw):
         )
     )
     oracle = Oracle(truth, tile_size=max(256, 2 * big + 32), gsd_m=0.5, max_building_px=big + 4)
-    res = reconstruct(files["image"], oracle, min_area_m2=1.0, tolerance_m=0.2)
+    # exact offsets: no floor (the generator's lowest houses are 3 m, under the default min_height_m)
+    res = reconstruct(files["image"], oracle, min_area_m2=1.0, tolerance_m=0.2, min_height_m=0.0)
     assert res.angle_source == "metadata" and res.run["metadata_view_source"] == "tags"
     assert abs(res.view.offset_angle_deg - 70.0) < 0.5 and abs(res.view.off_nadir_deg - 22.0) < 1e-6
     t = gpd.read_file(files["truth"], layer="buildings")

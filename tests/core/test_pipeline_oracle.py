@@ -12,6 +12,7 @@ import math
 import numpy as np
 import pytest
 from _scenes import Oracle, match_ious, write_scene
+from shapely.geometry import box
 
 from mlsbrn_geo import view as view_geometry
 from mlsbrn_geo.api import reconstruct
@@ -251,3 +252,39 @@ def test_footprint_source_defaults_to_the_models_choice(tmp_path):
                 "footprint_source": "roof_height",
             }
         )
+
+
+class NoLeanOracle(Oracle):
+    """The oracle with no offsets at all (a model that sees no lean, or one against the view)."""
+
+    def predict(self, image, job):
+        det = super().predict(image, job)
+        det.offsets = np.zeros_like(det.offsets)
+        return det
+
+
+def test_offsets_are_at_least_the_lowest_buildings(tmp_path):
+    # roof_offset footprints of 4 m buildings at 40 deg (6.7 px at 0.5 m): a model that sees no lean
+    # leaves each footprint on its roof; with the view metadata the offset is at least a min_height_m
+    # (default 4 m) building's, which puts the footprints back on the ground
+    feet = [box(60 + 90 * i, 80 + 70 * (i % 2), 88 + 90 * i, 104 + 70 * (i % 2)) for i in range(4)]
+    truth = write_scene(tmp_path / "a.tif", off_nadir_deg=40.0, footprints_px=feet, heights=[4.0] * 4)
+    kw = dict(footprint_source="roof_offset", tolerance_m=0.5, min_area_m2=1.0)
+    res = reconstruct(truth.path, NoLeanOracle(truth), **kw)
+    per_m = math.tan(math.radians(40.0)) / 0.5
+    assert res.run["parameters"]["min_offset_px"] == pytest.approx(4.0 * per_m, rel=1e-6)
+    b = res.buildings
+    ious = match_ious(b.geometry, truth.footprints_map(), b.crs, res.metric_crs, truth.crs)
+    assert len(b) == 4 and ious.min() > 0.9, ious
+    assert np.allclose(b["height_geom_m"], 4.0, atol=0.05)
+    off = reconstruct(truth.path, NoLeanOracle(truth), min_height_m=0.0, **kw)
+    assert off.run["parameters"]["min_offset_px"] == 0.0
+    b = off.buildings
+    ious_off = match_ious(b.geometry, truth.footprints_map(), b.crs, off.metric_crs, truth.crs)
+    assert ious_off.max() < 0.8, ious_off
+    # without view metadata the direction is unknown: nothing is lengthened
+    bare = write_scene(
+        tmp_path / "b.tif", off_nadir_deg=40.0, footprints_px=feet, heights=[4.0] * 4, tags=False
+    )
+    res = reconstruct(bare.path, NoLeanOracle(bare), **kw)
+    assert res.run["parameters"]["min_offset_px"] == 0.0

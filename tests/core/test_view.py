@@ -122,3 +122,13 @@ def test_project_offsets_removes_the_cross_view_error(h, gsd, theta, phi, cross)
 def test_project_offsets_clamps_roofs_leaning_against_the_view():
     out = g.project_offsets([[-5.0, 1.0], [4.0, 3.0]], (1.0, 0.0))
     np.testing.assert_allclose(out, [[0.0, 0.0], [4.0, 0.0]])
+
+
+def test_project_offsets_lengthens_offsets_below_the_lowest_building():
+    # a 4 m building at 45 deg and 0.5 m is 8 px: a shorter (or reversed) offset becomes 8 px along
+    # the view, a longer one keeps its length
+    u = (0.6, -0.8)
+    out = g.project_offsets([[0.0, 0.0], [-3.0, 4.0], [1.2, -1.6], [6.0, -8.0]], u, min_length_px=8.0)
+    np.testing.assert_allclose(np.hypot(out[:, 0], out[:, 1]), [8.0, 8.0, 8.0, 10.0])
+    np.testing.assert_allclose(out[3], [6.0, -8.0])
+    np.testing.assert_allclose(out[0] / 8.0, u)

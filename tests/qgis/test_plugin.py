@@ -31,7 +31,7 @@ def test_reconstruct_parameters_cover_the_issue(plugin):
     names = {p.name(): p for p in alg.parameterDefinitions()}
     for name in (
         "INPUT", "MODEL", "SCORE_THRESHOLD", "REGULARISE", "TOLERANCE", "MIN_AREA", "FOOTPRINT_SOURCE",
-        "ANGLE_MODE", "TTA", "OFF_NADIR", "SENSOR_AZIMUTH", "DEM", "OUTPUT", "CITYJSON",
+        "ANGLE_MODE", "MIN_HEIGHT", "TTA", "OFF_NADIR", "SENSOR_AZIMUTH", "DEM", "OUTPUT", "CITYJSON",
     ):  # fmt: skip
         assert name in names, name
     assert names["INPUT"].type() == "raster"
@@ -42,6 +42,7 @@ def test_reconstruct_parameters_cover_the_issue(plugin):
     assert len(names["TTA"].options()) == 5 and names["TTA"].defaultValue() == 0  # the model's choice
     assert {o.name() for o in alg.outputDefinitions()} >= {"OUTPUT", "CITYJSON", "N_BUILDINGS"}
     assert names["TOLERANCE"].defaultValue() == 1.0 and names["MIN_AREA"].defaultValue() == 10.0
+    assert names["MIN_HEIGHT"].defaultValue() == 4.0
 
     evaluate = QgsApplication.processingRegistry().algorithmById("mlsbrn:evaluate")
     assert {p.name() for p in evaluate.parameterDefinitions()} == {
