@@ -101,3 +101,23 @@ def test_synthetic_source_renders_at_native_gsds_and_resamples_to_the_model_gsd(
     # offsets are metric: at 0.5 m/px an offset is height * tan(off-nadir) / 0.5 px long
     b = max(s.buildings, key=lambda b: b.height_m)
     assert np.hypot(*b.offset_px) == pytest.approx(b.height_m * np.tan(np.radians(20)) / 0.5, rel=0.02)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_a_pan_tile_stays_grey_through_the_whole_augmentation(seed):
+    # at inference a panchromatic image reaches the model as its band repeated: every augmentation after
+    # the pan look (noise, haze, blur, JPEG, photometric gain and noise) must keep the bands equal
+    s = toy_sample(10 + seed, size=128)
+    cfg = AugmentConfig(photometric=1.0, sensor=ALL_ON)
+    out = augment(s, cfg, np.random.default_rng(seed))
+    img = out.image.astype(int)
+    assert np.array_equal(img[..., 0], img[..., 1]) and np.array_equal(img[..., 0], img[..., 2])
+    assert np.abs(img - s.image.astype(int)).mean() > 5
+
+
+def test_a_colour_tile_keeps_its_per_band_gain_and_noise():
+    s = toy_sample(20, size=128)
+    out = augment(s, AugmentConfig(photometric=1.0, sensor=SensorConfig(noise=1.0)), np.random.default_rng(0))
+    img = out.image.astype(int)
+    assert not np.array_equal(img[..., 0] - s.image[..., 0], img[..., 1] - s.image[..., 1])
+    assert S.is_grey(np.repeat(img[..., :1], 3, axis=2)) and not S.is_grey(img)

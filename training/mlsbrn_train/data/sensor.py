@@ -25,6 +25,12 @@ from .targets import rasterize
 PAN_WEIGHTS = (0.25, 0.55, 0.2)
 
 
+def is_grey(x: np.ndarray) -> bool:
+    """Whether an ``[H, W, C]`` image has one value per pixel in every band (a panchromatic tile as the
+    core feeds it to the model: the band repeated)."""
+    return x.ndim == 3 and x.shape[2] > 1 and bool((x == x[..., :1]).all())
+
+
 def _smooth_noise(shape: Tuple[int, int], sigma: float, rng: np.random.Generator) -> np.ndarray:
     """Zero-mean, unit-std Gaussian noise blurred with ``sigma`` pixels, float32 ``[H, W]``."""
     n = rng.standard_normal(shape).astype(np.float32)
@@ -125,9 +131,11 @@ def blur(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
 
 
 def noise(x: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Signal-dependent (shot) plus read noise, in 0..255 units."""
+    """Signal-dependent (shot) plus read noise, in 0..255 units; one draw per pixel for a grey tile
+    (a panchromatic band stays one band)."""
     sd = np.sqrt(rng.uniform(0.0, 0.15) * np.maximum(x, 0) + rng.uniform(1.0, 16.0))
-    return x + rng.standard_normal(x.shape).astype(np.float32) * sd.astype(np.float32)
+    shape = (*x.shape[:2], 1) if is_grey(x) else x.shape
+    return x + rng.standard_normal(shape).astype(np.float32) * sd.astype(np.float32)
 
 
 def jpeg(img: np.ndarray, rng: np.random.Generator) -> np.ndarray:

@@ -19,7 +19,7 @@ from mlsbrn_geo import view as view_geometry
 
 from ..config import AugmentConfig
 from .sample import BuildingSample, Sample
-from .sensor import sensor_look
+from .sensor import is_grey, sensor_look
 
 PointMap = Callable[[np.ndarray], np.ndarray]
 
@@ -134,14 +134,17 @@ def scale(s: Sample, factor: float, rng: np.random.Generator, min_keep: float = 
 
 
 def photometric(s: Sample, rng: np.random.Generator) -> Sample:
-    """Brightness, contrast, per-channel gain, gamma and Gaussian noise (geometry untouched)."""
+    """Brightness, contrast, per-channel gain, gamma and Gaussian noise (geometry untouched). A grey
+    tile stays grey: one gain and one noise value for all its bands, as a panchromatic image reaches the
+    model at inference."""
     x = s.image.astype(np.float32) / 255.0
+    bands = 1 if is_grey(x) else x.shape[2]
     x = x * rng.uniform(0.75, 1.25) + rng.uniform(-0.08, 0.08)
-    x = x * rng.uniform(0.9, 1.1, size=(1, 1, x.shape[2]))
+    x = x * rng.uniform(0.9, 1.1, size=(1, 1, bands))
     mean = x.mean()
     x = (x - mean) * rng.uniform(0.8, 1.2) + mean
     x = np.clip(x, 0, 1) ** rng.uniform(0.8, 1.25)
-    x = x + rng.normal(0, rng.uniform(0, 0.02), size=x.shape)
+    x = x + rng.normal(0, rng.uniform(0, 0.02), size=(*x.shape[:2], bands))
     return s.copy(image=(np.clip(x, 0, 1) * 255 + 0.5).astype(np.uint8))
 
 
