@@ -48,14 +48,20 @@ def report(progress: Optional[ProgressCallback], done: int, total: int, message:
 
 
 class TqdmProgress:
-    """A :data:`ProgressCallback` drawing a tqdm bar on stderr (CLI). Use as a context manager."""
+    """A :data:`ProgressCallback` drawing a tqdm bar on stderr (CLI). Use as a context manager.
+
+    The bar is drawn on the first report, so a run that stops on bad input before any work starts
+    prints its error line alone."""
 
     def __init__(self, desc: str, unit: str = "it", disable: Optional[bool] = None) -> None:
-        from tqdm import tqdm
-
-        self._bar = tqdm(total=0, desc=desc, unit=unit, disable=disable, leave=True)
+        self._kw = dict(desc=desc, unit=unit, disable=disable, leave=True)
+        self._bar = None
 
     def __call__(self, done: int, total: int, message: str = "") -> None:
+        if self._bar is None:
+            from tqdm import tqdm
+
+            self._bar = tqdm(total=total, **self._kw)
         if self._bar.total != total:
             self._bar.total = total
         self._bar.n = done
@@ -67,4 +73,5 @@ class TqdmProgress:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._bar.close()
+        if self._bar is not None:
+            self._bar.close()

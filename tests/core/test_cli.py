@@ -205,7 +205,8 @@ def test_bad_inputs(files, tmp_path, capsys, case):
     argv, pattern = _bad_inputs(d, truth, model, tmp_path)[case]
     out = tmp_path / "out" / "b.gpkg"
     out.parent.mkdir()
-    code, _, err = run(["reconstruct", argv[0], "-o", out, *argv[1:], "--quiet"], capsys)
+    # without --quiet: no progress bar is drawn before the error, the error line stands alone
+    code, _, err = run(["reconstruct", argv[0], "-o", out, *argv[1:]], capsys)
     assert code != 0
     assert re.search(pattern, err), err
     assert "Traceback" not in err and len(err.strip().splitlines()) == 1
