@@ -204,9 +204,9 @@ class ReconstructOptions:
     min_height_m: float = _option(
         4.0, float, Cli(
             "--min-height",
-            "lowest building, metres: with the image's view metadata every roof's offset is at least "
-            "this building's, so a model's too-short offset cannot leave a footprint on its roof "
-            "(0 = the model's lengths)",
+            "lowest building, metres: with the image's view metadata each model offset, projected onto "
+            "the view, is at least this building's, so a too-short one cannot leave a footprint on its "
+            "roof (0 = the model's lengths)",
             "M",
         ), bounds=(0.0, 1000.0),
         gui=Gui("MIN_HEIGHT", "Lowest building (m), with view metadata", "number", widget_range=(0.0, 100.0),
