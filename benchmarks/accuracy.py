@@ -20,11 +20,14 @@ from pathlib import Path
 
 from mlsbrn_geo.cli.synth import number_or_range
 from mlsbrn_geo.heldout import FIRST_SEED, HeldOutSplit, score_held_out
+from mlsbrn_geo.options import ReconstructOptions
 from mlsbrn_geo.synthetic import STYLES
 from mlsbrn_geo.synthetic.spec import BANDS, DTYPES
 from mlsbrn_geo.tiling import FOOTPRINT_SOURCES
 from mlsbrn_geo.tta import TTA_CHOICES
 from mlsbrn_geo.view import ANGLE_MODES
+
+CORE = ReconstructOptions()  # the core's defaults
 
 
 def main(argv=None) -> int:
@@ -72,7 +75,10 @@ def main(argv=None) -> int:
         help="test-time tile copies, see reconstruct (default: the model's)",
     )
     p.add_argument(
-        "--min-height", type=float, default=None, help="see reconstruct (default: the core's, 4 m)"
+        "--min-height",
+        type=float,
+        default=None,
+        help=f"see reconstruct (default: the core's, {CORE.min_height_m} m)",
     )
     p.add_argument("--json", default=None, help="also write the result here")
     args = p.parse_args(argv)
@@ -116,7 +122,9 @@ def main(argv=None) -> int:
         "regularise": args.regularise,
         "footprint_source": used_source if args.footprint_source else f"{used_source} (the model's)",
         "angle_mode": args.angle_mode,
-        "min_height_m": args.min_height,
+        "min_height_m": args.min_height
+        if args.min_height is not None
+        else f"{CORE.min_height_m} (the core's)",
         "tta": used_tta if args.tta else f"{used_tta} (the model's)",
         "seconds": round(scores.seconds, 1),
         # overall, per_style; error_budget: recall at IoU 0.5 per true building: roofs, footprints with
