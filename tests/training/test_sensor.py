@@ -1,6 +1,7 @@
 """Domain randomisation toward real sensors (mlsbrn_train.data.sensor) and GSD resampling of generated
 scenes (mlsbrn_train.data.synthetic.resample): the look changes, the geometry never does."""
 
+import cv2
 import numpy as np
 import pytest
 from mlsbrn_train.config import AugmentConfig, SensorConfig, config_from_dict
@@ -12,7 +13,7 @@ from train_fixtures import toy_sample
 
 from mlsbrn_geo.errors import InputError
 
-ALL_ON = SensorConfig(roofs=1, trees=1, clutter=1, pan=1, haze=1, blur=1, noise=1, jpeg=1)
+ALL_ON = SensorConfig(roofs=1, trees=1, tree_groups=1, clutter=1, pan=1, haze=1, blur=1, noise=1, jpeg=1)
 
 
 def _same_geometry(a, b):
@@ -64,6 +65,24 @@ def test_trees_darken_and_texture_the_ground_near_buildings():
     x = s.image.astype(np.float32)
     out = S.add_trees(x.copy(), s, np.random.default_rng(0), density=4.0)
     assert (np.abs(out - x).max(2) > 10).mean() > 0.05
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_tree_groups_are_large_canopy_on_open_ground(seed):
+    """Crowns 10-22 m across, in groups: far larger than any crown the generator or add_trees draws
+    (at most 10 m), and kept off the labels (only a tree's shadow may reach a building)."""
+    s = toy_sample(3, size=320, n=4)
+    x = s.image.astype(np.float32)
+    built = np.zeros(x.shape[:2], bool)
+    for b in s.buildings:
+        built |= rasterize(b.footprint, x.shape[:2]).astype(bool) | rasterize(b.roof, x.shape[:2]).astype(bool)
+    out = S.add_tree_groups(x.copy(), s, np.random.default_rng(seed))
+    changed = np.abs(out - x).max(2) > 10
+    n, _, stats, _ = cv2.connectedComponentsWithStats(changed.astype(np.uint8))
+    largest = stats[1:, cv2.CC_STAT_AREA].max() if n > 1 else 0
+    one_big_crown = np.pi * (5.0 / s.gsd_m) ** 2  # px, a 10 m crown
+    assert largest > 4 * one_big_crown
+    assert (changed & built).sum() < 0.1 * built.sum()
 
 
 def test_sensor_section_reads_from_yaml_and_rejects_unknown_parts():

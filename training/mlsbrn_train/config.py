@@ -175,6 +175,7 @@ class SensorConfig:
 
     roofs: float = 0.0  # roofs recoloured: dark, bright or any hue
     trees: float = 0.0  # tree crowns with shadows, half of them beside or over buildings
+    tree_groups: float = 0.0  # park and avenue trees on open ground: crowns 10-22 m across, in groups
     clutter: float = 0.0  # multiplicative texture at two scales
     pan: float = 0.0  # a single panchromatic band, 11-bit, stretched like the core (2-98 %)
     haze: float = 0.0

@@ -99,6 +99,63 @@ def add_trees(x: np.ndarray, s: Sample, rng: np.random.Generator, density: float
     return x * (1.0 - canopy) + crown * canopy
 
 
+def add_tree_groups(x: np.ndarray, s: Sample, rng: np.random.Generator) -> np.ndarray:
+    """Park and avenue trees on open ground: 1-4 groups (a row or a clump) of 2-6 crowns 10-22 m
+    across, each crown lumpy (several lobes), lit toward the sun, with a strong leaf texture and its
+    shadow. The generator's crowns are 3-10 m; a real sensor's canopy is often far larger, and without it
+    a large dark textured blob is never shown as ground. Crowns whose reach would cover a building's
+    footprint or roof by more than a tenth are not drawn: these are negatives, never over labels.
+    ``x``: float32 ``[H, W, 3]`` 0..255."""
+    h, w = x.shape[:2]
+    built = np.zeros((h, w), np.uint8)
+    for b in s.buildings:
+        for ring in (b.footprint, b.roof):
+            if ring is not None and len(ring) >= 3:
+                built |= rasterize(np.asarray(ring), (h, w)).astype(np.uint8)
+    gsd = max(s.gsd_m, 1e-3)
+    sun = rng.uniform(0, 2 * np.pi)
+    sun_v = np.array([np.cos(sun), np.sin(sun)])
+    canopy = np.zeros((h, w), np.float32)
+    light = np.zeros((h, w), np.float32)
+    shade = np.zeros((h, w), np.float32)
+    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+    for _ in range(int(rng.integers(1, 5))):
+        n, start = int(rng.integers(2, 7)), rng.uniform(0, 1, 2) * np.array([w, h])
+        along = rng.uniform(0, 2 * np.pi)
+        row = rng.random() < 0.5  # an avenue row, else a clump
+        for k in range(n):
+            r = rng.uniform(5.0, 11.0) / gsd
+            if row:
+                c = start + k * 1.6 * r * np.array([np.cos(along), np.sin(along)])
+            else:
+                c = start + rng.normal(0, 1.2 * r, 2)
+            disc = np.zeros((h, w), np.uint8)  # the reach of its lobes
+            cv2.circle(disc, (int(c[0]), int(c[1])), int(1.4 * r), 1, -1)
+            area = int(disc.sum())
+            if area == 0 or (disc & built).sum() > 0.1 * area:
+                continue
+            cv2.circle(shade, (int(c[0] + sun_v[0] * 0.8 * r), int(c[1] + sun_v[1] * 0.8 * r)), int(r), 1.0, -1)
+            crown = np.zeros((h, w), np.float32)
+            for _lobe in range(int(rng.integers(4, 8))):
+                lc = c + rng.normal(0, 0.35 * r, 2)
+                lr = int(r * rng.uniform(0.45, 0.7))
+                cv2.circle(crown, (int(lc[0]), int(lc[1])), lr, 1.0, -1)
+            canopy = np.maximum(canopy, crown)
+            # brighter on the sun's side of the crown, -1..1 across it
+            tilt = ((xx - c[0]) * -sun_v[0] + (yy - c[1]) * -sun_v[1]) / r
+            light = np.where(crown > 0, np.clip(tilt, -1, 1), light)
+    if not canopy.any():
+        return x
+    soft = rng.uniform(0.8, 2.0)
+    shade = cv2.GaussianBlur(shade, (0, 0), 2 * soft)[..., None] * (1.0 - canopy[..., None])
+    canopy = cv2.GaussianBlur(canopy, (0, 0), soft)[..., None]
+    x *= 1.0 - rng.uniform(0.35, 0.65) * shade
+    leaf = np.array([rng.uniform(20, 70), rng.uniform(30, 90), rng.uniform(15, 55)], np.float32)
+    grain = 0.6 * _smooth_noise((h, w), rng.uniform(1.0, 2.5), rng) + 0.4 * _smooth_noise((h, w), 0.6, rng)
+    tex = np.clip(1.0 + 0.45 * grain + 0.35 * light, 0.15, 2.5)[..., None]
+    return x * (1.0 - canopy) + leaf[None, None, :] * tex * canopy
+
+
 def clutter(x: np.ndarray, rng: np.random.Generator, amplitude: float) -> np.ndarray:
     """Multiplicative texture at two scales (ground clutter, roof detail the generator lacks)."""
     h, w = x.shape[:2]
@@ -152,6 +209,8 @@ def sensor_look(s: Sample, cfg: SensorConfig, rng: np.random.Generator) -> Sampl
         x = recolour_roofs(x, s, rng, rng.uniform(0.3, 1.0))
     if rng.random() < cfg.trees:
         x = add_trees(x, s, rng, rng.uniform(0.5, 4.0))
+    if cfg.tree_groups > 0 and rng.random() < cfg.tree_groups:  # no draw when off: older recipes unchanged
+        x = add_tree_groups(x, s, rng)
     if rng.random() < cfg.clutter:
         x = clutter(x, rng, rng.uniform(0.05, 0.25))
     x = np.clip(x, 0, 255)
@@ -169,4 +228,4 @@ def sensor_look(s: Sample, cfg: SensorConfig, rng: np.random.Generator) -> Sampl
     return s.copy(image=np.ascontiguousarray(img))
 
 
-__all__ = ["sensor_look", "to_pan", "recolour_roofs", "add_trees"]
+__all__ = ["sensor_look", "to_pan", "recolour_roofs", "add_trees", "add_tree_groups"]
