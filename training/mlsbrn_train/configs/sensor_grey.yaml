@@ -4,6 +4,8 @@
 # exactly grey tiles). Start: the 0.5.1 weights rebuilt from its ONNX file.
 #   mlsbrn-train import-onnx mlsbrn_geo/data/models/default.onnx -o runs/base051.pt
 #   mlsbrn-train train training/mlsbrn_train/configs/sensor_grey.yaml --out runs/sensor_grey
+# Tried 2026-12-24 (1000 steps, about 38 minutes on one thread) and not shipped: docs/model-card.md,
+# "Tried and not shipped: stage 6".
 name: mlsbrn-default
 seed: 9
 log_every: 20
