@@ -99,12 +99,24 @@ def add_trees(x: np.ndarray, s: Sample, rng: np.random.Generator, density: float
     return x * (1.0 - canopy) + crown * canopy
 
 
+def _window(centres, radii, size_hw: Tuple[int, int]):
+    """The image window around discs (integer ``(x, y)`` centres, radii, px) clipped to ``size_hw``:
+    ``((row slice, col slice), (x0, y0))``, or ``None`` where nothing of them is inside."""
+    c = np.asarray(centres, np.int64).reshape(-1, 2)
+    r = np.asarray(radii, np.int64).reshape(-1, 1)
+    (x0, y0), (x1, y1) = np.maximum((c - r - 1).min(0), 0), np.minimum((c + r + 2).max(0), size_hw[::-1])
+    if x0 >= x1 or y0 >= y1:
+        return None
+    return (slice(int(y0), int(y1)), slice(int(x0), int(x1))), (int(x0), int(y0))
+
+
 def add_tree_groups(x: np.ndarray, s: Sample, rng: np.random.Generator) -> np.ndarray:
     """Park and avenue trees on open ground: 1-4 groups (a row or a clump) of 2-6 crowns 10-22 m
     across, each crown lumpy (several lobes), lit toward the sun, with a strong leaf texture and its
     shadow. The generator's crowns are 3-10 m; a real sensor's canopy is often far larger, and without it
-    a large dark textured blob is never shown as ground. Crowns whose reach would cover a building's
-    footprint or roof by more than a tenth are not drawn: these are negatives, never over labels.
+    a large dark textured blob is never shown as ground. A crown is not drawn where a tenth or more of
+    its reach (1.4 x its radius) lies on a building's footprint or roof: these are negatives, never over
+    labels.
     ``x``: float32 ``[H, W, 3]`` 0..255."""
     h, w = x.shape[:2]
     built = np.zeros((h, w), np.uint8)
@@ -118,7 +130,6 @@ def add_tree_groups(x: np.ndarray, s: Sample, rng: np.random.Generator) -> np.nd
     canopy = np.zeros((h, w), np.float32)
     light = np.zeros((h, w), np.float32)
     shade = np.zeros((h, w), np.float32)
-    yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     for _ in range(int(rng.integers(1, 5))):
         n, start = int(rng.integers(2, 7)), rng.uniform(0, 1, 2) * np.array([w, h])
         along = rng.uniform(0, 2 * np.pi)
@@ -129,21 +140,33 @@ def add_tree_groups(x: np.ndarray, s: Sample, rng: np.random.Generator) -> np.nd
                 c = start + k * 1.6 * r * np.array([np.cos(along), np.sin(along)])
             else:
                 c = start + rng.normal(0, 1.2 * r, 2)
-            disc = np.zeros((h, w), np.uint8)  # the reach of its lobes
-            cv2.circle(disc, (int(c[0]), int(c[1])), int(1.4 * r), 1, -1)
+            ci = (int(c[0]), int(c[1]))
+            reach = _window(ci, [int(1.4 * r)], (h, w))  # the reach of its lobes
+            if reach is None:
+                continue
+            (ys, xs), (ox, oy) = reach
+            disc = np.zeros((ys.stop - ys.start, xs.stop - xs.start), np.uint8)
+            cv2.circle(disc, (ci[0] - ox, ci[1] - oy), int(1.4 * r), 1, -1)
             area = int(disc.sum())
-            if area == 0 or (disc & built).sum() > 0.1 * area:
+            if area == 0 or (disc & built[ys, xs]).sum() > 0.1 * area:
                 continue
             cv2.circle(shade, (int(c[0] + sun_v[0] * 0.8 * r), int(c[1] + sun_v[1] * 0.8 * r)), int(r), 1.0, -1)
-            crown = np.zeros((h, w), np.float32)
+            lobes = []
             for _lobe in range(int(rng.integers(4, 8))):
                 lc = c + rng.normal(0, 0.35 * r, 2)
-                lr = int(r * rng.uniform(0.45, 0.7))
-                cv2.circle(crown, (int(lc[0]), int(lc[1])), lr, 1.0, -1)
-            canopy = np.maximum(canopy, crown)
+                lobes.append(((int(lc[0]), int(lc[1])), int(r * rng.uniform(0.45, 0.7))))
+            win = _window([lc for lc, _ in lobes], [lr for _, lr in lobes], (h, w))
+            if win is None:
+                continue
+            (ys, xs), (ox, oy) = win
+            crown = np.zeros((ys.stop - ys.start, xs.stop - xs.start), np.float32)
+            for (lx, ly), lr in lobes:
+                cv2.circle(crown, (lx - ox, ly - oy), lr, 1.0, -1)
+            canopy[ys, xs] = np.maximum(canopy[ys, xs], crown)
             # brighter on the sun's side of the crown, -1..1 across it
+            yy, xx = np.mgrid[ys, xs].astype(np.float32)
             tilt = ((xx - c[0]) * -sun_v[0] + (yy - c[1]) * -sun_v[1]) / r
-            light = np.where(crown > 0, np.clip(tilt, -1, 1), light)
+            light[ys, xs] = np.where(crown > 0, np.clip(tilt, -1, 1), light[ys, xs])
     if not canopy.any():
         return x
     soft = rng.uniform(0.8, 2.0)
