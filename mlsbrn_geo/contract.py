@@ -11,6 +11,16 @@ Graph input (one tile, batch of one)::
                                    the graph (recorded in ``normalisation`` for information).
                                    H = W = ``tile_size``.
 
+Optional input (a graph input with a default value, an ONNX initializer of the same name)::
+
+    min_score  float32 []          detections scoring below it are dropped before the building heads
+                                   run (masks, offsets, heights: most of the graph's per-building
+                                   work). The default is the training score threshold (0.05). The
+                                   core feeds the lowest score its run can still keep (the run's
+                                   score threshold, or the test-time augmentation's candidate score),
+                                   so every detection it keeps is the same and the tile runs faster.
+                                   Graphs without it (exported before 2026-12-24) run as they are.
+
 Graph outputs (K detections after NMS, sorted by score, descending)::
 
     boxes                float32 [K, 4]       building box (union of roof and footprint boxes),
@@ -45,6 +55,8 @@ SCHEMA_KEY = "mlsbrn_schema_version"
 METADATA_KEY = "mlsbrn_metadata"
 
 INPUT_NAME = "image"
+#: The optional score floor input (a scalar with a default; see the module docstring).
+MIN_SCORE_NAME = "min_score"
 OUTPUT_NAMES: List[str] = [
     "boxes",
     "scores",

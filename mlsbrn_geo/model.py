@@ -7,6 +7,7 @@ test oracles that produce the same record from ground truth (so they exercise th
 
 from __future__ import annotations
 
+import copy
 import math
 import os
 from dataclasses import dataclass
@@ -15,11 +16,17 @@ from typing import Any, Dict, List, Optional, Protocol, Sequence, Union
 
 import numpy as np
 
-from .contract import INPUT_NAME, OUTPUT_NAMES, ModelContractError, ModelMetadata
+from .contract import INPUT_NAME, MIN_SCORE_NAME, OUTPUT_NAMES, ModelContractError, ModelMetadata
 from .errors import InputError
 from .options import PROVIDER_NAMES
 
 PathLike = Union[str, "os.PathLike[str]"]
+
+#: onnxruntime graph optimisers left out. ``QDQPropagationTransformer`` moves a quantised graph's
+#: Quantize / Dequantize pairs across MaxPool, which then runs on uint8 in a slow kernel (a ResNet stem's
+#: pool took 18-20 ms of a 512 px tile on one thread, against 2.5 ms in float32); the outputs are the
+#: same bit for bit (max is monotonic), measured in docs/model-card.md. Unknown names are ignored.
+DISABLED_OPTIMIZERS = ["QDQPropagationTransformer"]
 
 
 @dataclass
@@ -266,6 +273,9 @@ class OnnxModel:
             raise InputError(f"model {self.path}: no such file; pass --model PATH.onnx")
         opts = ort.SessionOptions()
         opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+        # errors only: onnxruntime warns about every input with a default (the contract's min_score),
+        # and what can fail here is reported by this class with its fix
+        opts.log_severity_level = 3
         if threads is not None:
             if int(threads) < 1:
                 raise InputError(f"threads={threads}: give a positive number")
@@ -273,7 +283,12 @@ class OnnxModel:
             opts.inter_op_num_threads = 1
         self.providers = _pick_providers(providers)
         try:
-            self.session = ort.InferenceSession(str(self.path), sess_options=opts, providers=self.providers)
+            self.session = ort.InferenceSession(
+                str(self.path),
+                sess_options=opts,
+                providers=self.providers,
+                disabled_optimizers=DISABLED_OPTIMIZERS,
+            )
         except Exception as exc:  # onnxruntime raises its own Fail/InvalidProtobuf types
             msg = str(exc).splitlines()[0][:200]
             raise InputError(
@@ -286,6 +301,21 @@ class OnnxModel:
         except ModelContractError as exc:
             raise InputError(str(exc)) from None
         self._check_graph()
+        #: the score floor fed to the graph's optional ``min_score`` input (None: the graph's default)
+        self.min_score: Optional[float] = None
+        self._has_min_score = any(
+            i.name == MIN_SCORE_NAME for i in self.session.get_overridable_initializers()
+        )
+
+    def with_min_score(self, min_score: float) -> OnnxModel:
+        """This model (sharing its session) with detections scoring below ``min_score`` (0..1) dropped
+        inside the graph, before its building heads run: the same detections above it, faster. Graphs
+        without the contract's ``min_score`` input return every detection, as before."""
+        if not 0.0 <= float(min_score) <= 1.0:
+            raise InputError(f"min_score={min_score}: give a score between 0 and 1")
+        floored = copy.copy(self)
+        floored.min_score = float(min_score)
+        return floored
 
     def _check_graph(self) -> None:
         ins = [i.name for i in self.session.get_inputs()]
@@ -302,9 +332,11 @@ class OnnxModel:
         return str(self.session.get_providers()[0])
 
     def predict(self, image: np.ndarray, job: Any = None) -> TileDetections:
-        x = np.ascontiguousarray(image, dtype=np.float32)[None]
+        feeds = {INPUT_NAME: np.ascontiguousarray(image, dtype=np.float32)[None]}
+        if self._has_min_score and self.min_score is not None:
+            feeds[MIN_SCORE_NAME] = np.asarray(self.min_score, dtype=np.float32)
         try:
-            res = self.session.run(OUTPUT_NAMES, {INPUT_NAME: x})
+            res = self.session.run(OUTPUT_NAMES, feeds)
         except Exception as exc:  # onnxruntime's own error types (a graph that fails at run time)
             raise _bad_output(
                 self.path.name, getattr(job, "index", None), f"an error ({str(exc).splitlines()[0][:120]})"

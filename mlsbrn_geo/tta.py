@@ -236,9 +236,14 @@ def with_tta(
     from :data:`MIN_SCORE` (or the run's ``score_threshold`` if that is lower)."""
     n = int(predictor.metadata.tta if tta is None else tta)
     transforms_for(n)  # validates
+    # the lowest score the run can keep: the threshold itself with one copy, else the fusion's candidates
+    floor = float(score_threshold) if n == 1 else min(MIN_SCORE, float(score_threshold))
+    floored = getattr(predictor, "with_min_score", None)
+    if floored is not None:  # the graph skips the building heads of the detections below the floor
+        predictor = floored(floor)
     if n == 1:
         return predictor, n
-    return TestTimeAugmented(predictor, n, min(MIN_SCORE, float(score_threshold))), n
+    return TestTimeAugmented(predictor, n, floor), n
 
 
 __all__ = [

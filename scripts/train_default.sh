@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# The recipe of the shipped default model (0.5.1), in five stages:
+# The recipe of the shipped default model (0.5.2), in five stages:
 #   stage 1: default_30_30_40.yaml, a 30/30/40 mix of X^OH / X^H / X^N on generated 256 px tiles, from
 #            scratch                                                                     -> runs/default
 #   stage 2: default_finetune.yaml, a 50/25/25 mix, from stage 1 with new PBC heads     -> runs/default_ft
@@ -11,8 +11,9 @@
 #   stage 5: sensor_terraced.yaml, stage 4 continued with the terraced style, 1800 steps -> runs/sensor_terraced
 # then export to ONNX (image angle, per-building offsets from the field, projected onto that angle; the
 # core draws footprints from the roof moved back by the offset unless told otherwise), its Convs statically
-# quantised to int8 (0.5.1; 0.5.0 was the same checkpoint with int8-stored, float-computed kernels), and
-# evaluate on held-out synthetic scenes.
+# quantised to int8 (0.5.1; 0.5.0 was the same checkpoint with int8-stored, float-computed kernels), with the
+# contract's min_score input (0.5.2 is the 0.5.1 file given it by `mlsbrn-train add-min-score`; an export
+# by this script has it already), and evaluate on held-out synthetic scenes.
 #   bash scripts/train_default.sh [--device cuda]      # resumable: run it again to continue any stage
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -57,7 +58,7 @@ stage "$CONFIGS/sensor_terraced.yaml" runs/sensor_terraced   # init_from: runs/s
 R=runs/sensor_terraced
 # shellcheck disable=SC2086
 # int8 weights and activations (QDQ, ranges from 32 generated tiles): faster on CPU, 31 MB (model card)
-$PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --model-version "${VERSION:-0.5.1}" \
+$PY/mlsbrn-train export $R/last.pt -o $R/model.onnx --model-version "${VERSION:-0.5.2}" \
   ${EXPORT/--int8-conv-weights/--int8-activations}
 $PY/python benchmarks/accuracy.py --model $R/model.onnx --json $R/accuracy.json
 $PY/python benchmarks/accuracy.py --model $R/model.onnx --gsd 0.3 --size 768 --bands pan --dtype uint16 \

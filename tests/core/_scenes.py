@@ -288,11 +288,14 @@ def fixture_onnx(
     drop_output: Optional[str] = None,
     props: Optional[dict] = None,
     outputs: Optional[dict] = None,
+    min_score: Optional[float] = None,
 ) -> Path:
     """A tiny ONNX graph obeying the contract: one fixed building in the middle of every tile.
 
     Outputs depend on the input only through a zero-weighted mean (so the input is used). ``outputs``
     replaces some outputs' constant arrays (name -> array), e.g. to build a model that breaks the contract.
+    ``min_score``: the graph gets the contract's optional ``min_score`` input with that default and drops
+    the detections scoring below it.
     """
     import onnx
     from onnx import TensorProto, helper, numpy_helper
@@ -322,21 +325,30 @@ def fixture_onnx(
         helper.make_node("Mul", ["mean_all", "zero"], ["z"]),
     ]
     inits = [numpy_helper.from_array(np.array(0.0, np.float32), "zero")]
+    inputs = [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, ts, ts])]
+    if min_score is not None:
+        inputs.append(helper.make_tensor_value_info("min_score", TensorProto.FLOAT, []))
+        inits.append(numpy_helper.from_array(np.array(min_score, np.float32), "min_score"))
+        nodes += [
+            helper.make_node("GreaterOrEqual", ["scores_c", "min_score"], ["keep_b"]),
+            helper.make_node("NonZero", ["keep_b"], ["keep_2d"]),
+            helper.make_node("Squeeze", ["keep_2d", "axis0"], ["keep"]),
+        ]
+        inits.append(numpy_helper.from_array(np.array([0], np.int64), "axis0"))
     outputs = []
     for name, arr in consts.items():
         out = name[:-2]
         if out == drop_output:
             continue
         inits.append(numpy_helper.from_array(arr, name))
-        nodes.append(helper.make_node("Add", [name, "z"], [out]))
-        outputs.append(helper.make_tensor_value_info(out, TensorProto.FLOAT, list(arr.shape)))
-    graph = helper.make_graph(
-        nodes,
-        "mlsbrn_fixture",
-        [helper.make_tensor_value_info("image", TensorProto.FLOAT, [1, 3, ts, ts])],
-        outputs,
-        inits,
-    )
+        per_building = min_score is not None and out not in ("off_nadir_tan", "offset_angle_sincos")
+        nodes.append(helper.make_node("Add", [name, "z"], [out + "_all" if per_building else out]))
+        shape = list(arr.shape)
+        if per_building:
+            nodes.append(helper.make_node("Gather", [out + "_all", "keep"], [out], axis=0))
+            shape[0] = "K"
+        outputs.append(helper.make_tensor_value_info(out, TensorProto.FLOAT, shape))
+    graph = helper.make_graph(nodes, "mlsbrn_fixture", inputs, outputs, inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     for key, val in (props if props is not None else meta.to_props()).items():

@@ -38,3 +38,26 @@ def test_default_model_offsets_lean_along_its_image_angle():
     kept = det.scores >= model.metadata.score_threshold
     assert kept.sum() > 10
     assert (along[kept] > 0.5).sum() >= kept.sum() // 2, "most buildings get a non-zero offset"
+
+
+@pytest.mark.slow
+def test_default_model_score_floor_keeps_the_same_buildings():
+    """The shipped graph takes the contract's ``min_score``: with the floor the core feeds it returns
+    exactly the detections at or above it, and fewer in all (the work it saves)."""
+    if not DEFAULT_MODEL.is_file():
+        pytest.skip("no default model embedded")
+    from mlsbrn_geo.contract import MIN_SCORE_NAME
+    from mlsbrn_geo.tta import MIN_SCORE
+
+    model = OnnxModel(DEFAULT_MODEL, threads=1)
+    assert MIN_SCORE_NAME in {i.name for i in model.session.get_overridable_initializers()}
+    s = model.metadata.tile_size
+    with rasterio.open(SAMPLE) as src:
+        tile = src.read((1, 2, 3), window=Window(0, 0, s, s), boundless=True, fill_value=0)
+    every = model.predict(tile.astype(np.float32))
+    floored = model.with_min_score(MIN_SCORE).predict(tile.astype(np.float32))
+    keep = every.scores >= MIN_SCORE
+    assert 10 < len(floored) == int(keep.sum()) < len(every)
+    for name in ("boxes", "scores", "roof_masks", "footprint_masks", "offsets", "heights"):
+        np.testing.assert_array_equal(getattr(floored, name), getattr(every, name)[keep], err_msg=name)
+    assert floored.offset_angle_sincos == every.offset_angle_sincos

@@ -28,6 +28,29 @@ def test_load_and_predict(tmp_path):
     assert info["path"] == str(p) and json.dumps(info)
 
 
+def test_min_score_input_is_fed_when_the_graph_has_it(tmp_path):
+    from mlsbrn_geo.tta import MIN_SCORE, TestTimeAugmented, with_tta
+
+    scores = np.array([0.9, 0.45, 0.15], np.float32)
+    p = fixture_onnx(tmp_path / "floor.onnx", k=3, outputs={"scores": scores}, min_score=0.05)
+    m = OnnxModel(p, threads=1)
+    tile = np.zeros((3, 128, 128), np.float32)
+    assert m.predict(tile).scores.tolist() == pytest.approx(scores.tolist())  # the graph's default
+    assert m.with_min_score(0.4).predict(tile).scores.tolist() == pytest.approx([0.9, 0.45])
+    assert m.min_score is None and len(m.predict(tile)) == 3  # the original is unchanged
+    # a run asks for the lowest score it can keep: its threshold with one copy, the fusion's with more
+    one, n = with_tta(m, 1, 0.5)
+    assert n == 1 and one.min_score == 0.5 and one.predict(tile).scores.tolist() == [pytest.approx(0.9)]
+    four, n = with_tta(m, 4, 0.5)
+    assert isinstance(four, TestTimeAugmented) and four.predictor.min_score == MIN_SCORE
+    assert with_tta(m, 4, 0.1)[0].predictor.min_score == pytest.approx(0.1)
+    with pytest.raises(InputError, match="between 0 and 1"):
+        m.with_min_score(1.5)
+    # a graph without the input (exported before it existed) returns every detection at any floor
+    old = OnnxModel(fixture_onnx(tmp_path / "old.onnx", k=3, outputs={"scores": scores}), threads=1)
+    assert len(old.with_min_score(0.5).predict(tile)) == 3
+
+
 def test_foreign_onnx_is_rejected(tmp_path):
     p = fixture_onnx(tmp_path / "foreign.onnx", props={"producer": "someone else"})
     with pytest.raises(InputError, match="not an mlsbrn model"):

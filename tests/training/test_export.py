@@ -18,7 +18,7 @@ from mlsbrn_train.model import build_model
 from mlsbrn_train.train import train
 from train_fixtures import toy_sample
 
-from mlsbrn_geo.contract import INPUT_NAME, OUTPUT_NAMES, ModelMetadata
+from mlsbrn_geo.contract import INPUT_NAME, MIN_SCORE_NAME, OUTPUT_NAMES, ModelMetadata
 
 # Parity tolerances (float32, same detections): boxes 1e-2 px, probabilities 1e-3, offsets 1e-2 px,
 # heights 1e-2 m, image angles 1e-4.
@@ -95,6 +95,27 @@ def test_parity_random_and_scene(trained):
     got = _parity(model, path, img)
     assert got["scores"].shape[0] > 0
     assert got["roof_masks"].min() >= 0 and got["roof_masks"].max() <= 1
+
+
+def test_min_score_drops_only_the_detections_below_it(trained):
+    """The optional input defaults to the training threshold; a higher floor keeps exactly the detections
+    scoring at or above it, each with the same masks, offsets and heights."""
+    model, _cfg, path, _meta = trained
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    (default,) = [i for i in onnx.load(str(path)).graph.initializer if i.name == MIN_SCORE_NAME]
+    assert onnx.numpy_helper.to_array(default) == pytest.approx(model.roi_heads.score_thresh)
+    assert [i.name for i in sess.get_overridable_initializers()] == [MIN_SCORE_NAME]
+    img = toy_sample(42, size=128).image.transpose(2, 0, 1)[None].astype(np.float32)
+    every = dict(zip(OUTPUT_NAMES, sess.run(OUTPUT_NAMES, {INPUT_NAME: img})))
+    scores = every["scores"]
+    assert len(scores) >= 4 and scores.max() > scores.min()
+    floor = np.asarray(np.median(scores), dtype=np.float32)
+    kept = dict(zip(OUTPUT_NAMES, sess.run(OUTPUT_NAMES, {INPUT_NAME: img, MIN_SCORE_NAME: floor})))
+    keep = scores >= floor
+    assert 0 < len(kept["scores"]) == int(keep.sum()) < len(scores)
+    for name in OUTPUT_NAMES:
+        want = every[name] if name in ("off_nadir_tan", "offset_angle_sincos") else every[name][keep]
+        np.testing.assert_allclose(kept[name], want, atol=1e-5, err_msg=name)
 
 
 @pytest.mark.slow

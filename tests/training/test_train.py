@@ -108,6 +108,30 @@ def test_packaged_configs_load():
     assert not (loft.pbc or loft.rofe or loft.height)
 
 
+def test_config_base_applies_only_what_differs(tmp_path):
+    grey = load_config(packaged_config("sensor_grey"))
+    trees = load_config(packaged_config("sensor_grey_trees"))  # base: sensor_grey.yaml
+    assert trees.data.augment.sensor.tree_groups == 0.5 != grey.data.augment.sensor.tree_groups
+    same_sensor = dataclasses.replace(
+        trees.data.augment.sensor, tree_groups=grey.data.augment.sensor.tree_groups
+    )
+    assert same_sensor == grey.data.augment.sensor
+    assert (trees.schedule, trees.model, trees.seed) == (grey.schedule, grey.model, grey.seed)
+
+    (tmp_path / "a.yaml").write_text("base: sub/b.yaml\nschedule: {steps: 7}\n")
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "b.yaml").write_text("seed: 3\nschedule: {steps: 5, batch_size: 4}\n")
+    cfg = load_config(tmp_path / "a.yaml")
+    assert (cfg.seed, cfg.schedule.steps, cfg.schedule.batch_size) == (3, 7, 4)
+
+    (tmp_path / "sub" / "b.yaml").write_text("base: ../a.yaml\n")
+    with pytest.raises(InputError, match="loops"):
+        load_config(tmp_path / "a.yaml")
+    (tmp_path / "a.yaml").write_text("base: missing.yaml\n")
+    with pytest.raises(InputError, match="missing.yaml not found"):
+        load_config(tmp_path / "a.yaml")
+
+
 def test_bad_config_is_explained(tmp_path):
     with pytest.raises(InputError, match="unknown keys.*bakbone"):
         config_from_dict({"model": {"bakbone": "resnet18"}})

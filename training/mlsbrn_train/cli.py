@@ -159,6 +159,14 @@ def _cmd_import_onnx(args) -> int:
     return 0
 
 
+def _cmd_add_min_score(args) -> int:
+    from .export import add_min_score_input
+
+    default = add_min_score_input(args.model, args.output, args.overwrite, args.model_version)
+    print(f"wrote {args.output}: input 'min_score' added (default {default:g}); weights unchanged")
+    return 0
+
+
 def _add_inference_option(parser: argparse.ArgumentParser) -> None:
     parser.add_argument(
         "--inference",
@@ -350,6 +358,16 @@ def build_parser() -> argparse.ArgumentParser:
     )
     i.add_argument("--overwrite", action="store_true")
     i.set_defaults(func=_cmd_import_onnx)
+
+    a = sub.add_parser(
+        "add-min-score",
+        help="give a model exported before 2026-12-24 the contract's min_score input (faster in the core)",
+    )
+    a.add_argument("model", metavar="MODEL.onnx")
+    a.add_argument("-o", "--output", required=True, metavar="OUT.onnx")
+    a.add_argument("--model-version", default=None, help="the metadata's model_version to write")
+    a.add_argument("--overwrite", action="store_true")
+    a.set_defaults(func=_cmd_add_min_score)
     return p
 
 

@@ -301,25 +301,53 @@ def config_from_dict(raw: Mapping[str, Any], legacy: bool = False) -> TrainConfi
     return cfg
 
 
-def load_config(path: str | Path) -> TrainConfig:
-    """Read a YAML (``.yaml``/``.yml``) or TOML (``.toml``) config file."""
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(
-            f"config file {p} not found; pass a path like training/mlsbrn_train/configs/tiny.yaml"
-        )
+def _read_raw(p: Path) -> Dict[str, Any]:
     text = p.read_text()
     if p.suffix == ".toml":
         try:
             import tomllib  # type: ignore[import-not-found]
         except ImportError:  # pragma: no cover - python < 3.11
             import tomli as tomllib  # type: ignore[no-redef]
-        raw = tomllib.loads(text)
-    else:
-        import yaml
+        return tomllib.loads(text)
+    import yaml
 
-        raw = yaml.safe_load(text) or {}
-    return config_from_dict(raw)
+    raw = yaml.safe_load(text) or {}
+    if not isinstance(raw, dict):
+        raise InputError(f"config file {p}: expected a mapping of keys, got {type(raw).__name__}")
+    return raw
+
+
+def merge_config(base: Dict[str, Any], over: Dict[str, Any]) -> Dict[str, Any]:
+    """``over`` on top of ``base``: mappings merge key by key (recursively), anything else replaces."""
+    out = dict(base)
+    for k, v in over.items():
+        out[k] = merge_config(out[k], v) if isinstance(v, dict) and isinstance(out.get(k), dict) else v
+    return out
+
+
+def raw_config(path: str | Path, _seen: Tuple[Path, ...] = ()) -> Dict[str, Any]:
+    """The keys of a config file with its ``base:`` resolved: ``base: other.yaml`` (relative to the
+    file's folder) reads that config first and applies this file's keys on top (:func:`merge_config`),
+    so that a recipe stage states only what differs from the one it continues."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(
+            f"config file {p} not found; pass a path like training/mlsbrn_train/configs/tiny.yaml"
+        )
+    if p.resolve() in _seen:
+        chain = " -> ".join(str(q.name) for q in (*_seen, p.resolve()))
+        raise InputError(f"config file {p}: its base: chain loops ({chain})")
+    raw = _read_raw(p)
+    base = raw.pop("base", None)
+    if base is None:
+        return raw
+    return merge_config(raw_config(p.parent / str(base), (*_seen, p.resolve())), raw)
+
+
+def load_config(path: str | Path) -> TrainConfig:
+    """Read a YAML (``.yaml``/``.yml``) or TOML (``.toml``) config file (``base:`` resolved, see
+    :func:`raw_config`)."""
+    return config_from_dict(raw_config(path))
 
 
 def packaged_config(name: str) -> Path:

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import io
+import json
 import warnings
 from pathlib import Path
 from typing import Dict, List, Optional, Tuple
@@ -19,7 +20,15 @@ import numpy as np
 import torch
 from torch import Tensor, nn
 
-from mlsbrn_geo.contract import INPUT_NAME, OUTPUT_NAMES, ModelContractError, ModelMetadata, Normalisation
+from mlsbrn_geo.contract import (
+    INPUT_NAME,
+    METADATA_KEY,
+    MIN_SCORE_NAME,
+    OUTPUT_NAMES,
+    ModelContractError,
+    ModelMetadata,
+    Normalisation,
+)
 from mlsbrn_geo.errors import InputError, OutputError
 from mlsbrn_geo.io_atomic import atomic_path, check_writable
 
@@ -32,15 +41,85 @@ OPSET = 17
 
 
 class ContractWrapper(nn.Module):
-    """``image [1, 3, H, W]`` -> the contract's outputs, in :data:`OUTPUT_NAMES` order."""
+    """``image [1, 3, H, W]``, ``min_score []`` -> the contract's outputs, in :data:`OUTPUT_NAMES` order."""
 
     def __init__(self, model: MLSBRN) -> None:
         super().__init__()
         self.model = model.eval()
 
-    def forward(self, image: Tensor) -> Tuple[Tensor, ...]:
-        r = self.model(image)[0]
+    def forward(self, image: Tensor, min_score: Optional[Tensor] = None) -> Tuple[Tensor, ...]:
+        r = self.model(image, min_score=min_score)[0]
         return tuple(r[name] for name in OUTPUT_NAMES)
+
+
+def give_default(proto, name: str, value: float) -> None:
+    """Make graph input ``name`` optional: an initializer of the same name is its default (ONNX IR >= 4;
+    onnxruntime lists it in ``get_overridable_initializers``, not in ``get_inputs``)."""
+    from onnx import numpy_helper
+
+    if not any(i.name == name for i in proto.graph.input):
+        raise ValueError(f"graph has no input {name!r}")
+    if any(i.name == name for i in proto.graph.initializer):
+        raise ValueError(f"input {name!r} already has a default")
+    proto.graph.initializer.append(numpy_helper.from_array(np.asarray(value, dtype=np.float32), name))
+
+
+def add_min_score_input(src, output, overwrite: bool = False, model_version: Optional[str] = None) -> float:
+    """Give a graph exported before the contract's ``min_score`` input existed that input (atomic).
+
+    Such a graph drops detections below the training score threshold in the RoI heads' one ``Greater``
+    against a scalar constant (torchvision's ``score_thresh``, before NMS); that constant becomes the
+    input, with its value as the default. Detections at or above any floor come out as before (NMS only
+    lets a higher score suppress a lower one). ``model_version`` replaces the metadata's. Returns the
+    default. :class:`InputError` for a graph that has the input or whose threshold cannot be found."""
+    import onnx
+    from onnx import numpy_helper
+
+    proto = onnx.load(str(src))
+    if any(i.name == MIN_SCORE_NAME for i in proto.graph.input):
+        raise InputError(f"{src}: the graph already has the {MIN_SCORE_NAME!r} input")
+    check_writable(output, overwrite)
+    scalars = {i.name: numpy_helper.to_array(i) for i in proto.graph.initializer if not i.dims}
+    for n in proto.graph.node:
+        if n.op_type == "Constant" and n.attribute and n.attribute[0].name == "value":
+            if not n.attribute[0].t.dims:
+                scalars[n.output[0]] = numpy_helper.to_array(n.attribute[0].t)
+    hits = [
+        (n, j)
+        for n in proto.graph.node
+        if n.op_type == "Greater"
+        for j, name in enumerate(n.input)
+        if name in scalars and scalars[name].dtype == np.float32
+    ]
+    if len(hits) != 1:
+        raise InputError(
+            f"{src}: found {len(hits)} score-threshold comparisons (expected the RoI heads' one); "
+            "re-export the checkpoint with `mlsbrn-train export` instead"
+        )
+    node, j = hits[0]
+    default = float(scalars[node.input[j]])
+    node.input[j] = MIN_SCORE_NAME
+    proto.graph.input.append(onnx.helper.make_tensor_value_info(MIN_SCORE_NAME, onnx.TensorProto.FLOAT, []))
+    give_default(proto, MIN_SCORE_NAME, default)
+    if model_version is not None:
+        for p in proto.metadata_props:
+            if p.key == METADATA_KEY:
+                d = json.loads(p.value)
+                d["model_version"] = str(model_version)
+                p.value = json.dumps(d, sort_keys=True)
+    save_checked(proto, output, overwrite, source=str(src))
+    return default
+
+
+def save_checked(proto, output: str | Path, overwrite: bool, source: str) -> None:
+    """Write ``proto`` to ``output`` (atomically) once its contract metadata parses and the ONNX checker
+    passes; ``source`` names the file it came from in the error."""
+    import onnx
+
+    ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props}, source=source)
+    onnx.checker.check_model(proto)
+    with atomic_path(output, overwrite=overwrite) as tmp:
+        onnx.save(proto, str(tmp))
 
 
 def metadata_for(
@@ -235,21 +314,24 @@ def export_model(
     dummy = torch.full((1, 3, tile, tile), 127.0)
     # a textured dummy so that the traced graph sees detections (shapes stay dynamic in K)
     dummy += 60 * torch.sin(torch.arange(tile, dtype=torch.float32) / 7.0)[None, None, :, None]
+    # traced at a floor that keeps every detection of the dummy; the default is the training threshold
+    floor = torch.tensor(0.0)
     buf = io.BytesIO()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         with torch.no_grad():
             torch.onnx.export(
                 wrapper,
-                (dummy,),
+                (dummy, floor),
                 buf,
-                input_names=[INPUT_NAME],
+                input_names=[INPUT_NAME, MIN_SCORE_NAME],
                 output_names=list(OUTPUT_NAMES),
                 opset_version=OPSET,
                 dynamo=False,
                 dynamic_axes={n: {0: "K"} for n in OUTPUT_NAMES[:6]},
             )
     proto = onnx.load_from_string(buf.getvalue())
+    give_default(proto, MIN_SCORE_NAME, float(model.roi_heads.score_thresh))
     meta = metadata_for(
         model, cfg, model_version, step, tile, max_building_px, footprint_source, tta, score_threshold
     )

@@ -26,6 +26,7 @@ from typing import Dict, List, Optional, Tuple, Union
 
 import numpy as np
 
+from mlsbrn_geo.contract import MIN_SCORE_NAME
 from mlsbrn_geo.errors import InputError
 
 PathLike = Union[str, Path]
@@ -214,7 +215,7 @@ def state_dict_from_onnx(proto, model) -> Tuple[Dict, ImportReport]:
         for n in arrays
         if n not in taken
         and not n.startswith("onnx::")
-        and n not in ("model.pixel_mean", "model.pixel_std")
+        and n not in ("model.pixel_mean", "model.pixel_std", MIN_SCORE_NAME)  # the input's default
         and n.rstrip("0123456789") not in taken  # the quantiser's per-use copies of a shared bias
     ]
     return {**own, **new}, report

@@ -19,8 +19,6 @@ from typing import Iterator, List, Optional, Union
 
 import numpy as np
 
-from mlsbrn_geo.io_atomic import atomic_path
-
 PathLike = Union[str, Path]
 
 #: Seed of the first calibration scene (training tiles use seeds from 1000, the validation split 800000,
@@ -126,7 +124,7 @@ def quantize_model(
     import onnx
     from onnxruntime.quantization import CalibrationMethod, QuantFormat, QuantType, quantize_static
 
-    from mlsbrn_geo.contract import INPUT_NAME, METADATA_KEY, ModelMetadata
+    from mlsbrn_geo.contract import INPUT_NAME, METADATA_KEY
 
     root = logging.getLogger()
     level = root.level
@@ -164,10 +162,9 @@ def quantize_model(
             }
             d["architecture"] = arch
             p.value = json.dumps(d, sort_keys=True)
-    ModelMetadata.from_props({p.key: p.value for p in proto.metadata_props}, source=str(output))
-    onnx.checker.check_model(proto)
-    with atomic_path(output, overwrite=overwrite) as tmp_out:
-        onnx.save(proto, str(tmp_out))
+    from .export import save_checked
+
+    save_checked(proto, output, overwrite, source=str(output))
     return n_conv
 
 

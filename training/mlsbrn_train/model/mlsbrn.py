@@ -246,12 +246,19 @@ class BuildingRoIHeads(RoIHeads):
         gsd_m: float,
         field: Optional[Tensor] = None,
         direction: Optional[Tensor] = None,
+        min_score: Optional[Tensor] = None,
     ) -> List[Dict[str, Tensor]]:
+        """Detections per image. ``min_score`` (a scalar tensor; the contract's optional graph input)
+        drops those scoring below it before the building heads run; the others come out the same."""
         box_features = self.box_head(self.box_roi_pool(features, proposals, image_shapes))
         class_logits, box_regression = self.box_predictor(box_features)
         boxes, scores, _labels = self.postprocess_detections(
             class_logits, box_regression, proposals, image_shapes
         )
+        if min_score is not None:
+            kept = [torch.where(s >= min_score)[0] for s in scores]
+            boxes = [b[k] for b, k in zip(boxes, kept)]
+            scores = [s[k] for s, k in zip(scores, kept)]
         out = self.building_heads(features, boxes, image_shapes, field, direction)
         m = self.cfg.mask_size
         all_boxes = torch.cat(boxes, 0)
@@ -379,9 +386,11 @@ class MLSBRN(nn.Module):
         images: Tensor,
         targets: Optional[List[Dict[str, Tensor]]] = None,
         loss_terms: Sequence[str] = (),
+        min_score: Optional[Tensor] = None,
     ):
         """Training (``targets``): the loss dict, only ``loss_terms`` when given (the RPN and RoI heads are
-        skipped when none of their terms is asked for). Inference: one result dict per image."""
+        skipped when none of their terms is asked for). Inference: one result dict per image, without
+        the detections scoring below ``min_score`` (a scalar tensor) when given."""
         # a field-only training stage needs neither the image heads nor (with its own encoder) the trunk
         field_only = self.training and set(loss_terms) == {"offset_field"}
         image_list, features = self._features(
@@ -413,6 +422,7 @@ class MLSBRN(nn.Module):
             self.gsd_m,
             field if self.cfg.offset_field_rois else None,
             direction,
+            min_score,
         )
         for i, r in enumerate(results):
             r["off_nadir_tan"] = tan_pred[i : i + 1] if tan_pred is not None else images.new_zeros((1,))

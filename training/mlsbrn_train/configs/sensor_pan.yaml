@@ -1,0 +1,9 @@
+# Stage 7 of the default (CPU path), the pan-heavy arm: sensor_grey.yaml (0.5.1 continued on its own
+# stage-5 data, grey kept grey) with four in five tiles in the panchromatic look instead of one in two,
+# since one pan band costs about half the F1 (model card, "Known limits") and the real chip is pan.
+#   mlsbrn-train import-onnx mlsbrn_geo/data/models/default.onnx -o runs/base051.pt
+#   mlsbrn-train train training/mlsbrn_train/configs/sensor_pan.yaml --out runs/sensor_pan
+base: sensor_grey.yaml
+data:
+  augment:
+    sensor: {pan: 0.8}
