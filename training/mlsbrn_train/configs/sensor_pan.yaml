@@ -6,6 +6,8 @@
 # Ship rule, written before it ran (two seeds, 9 and 10, validation split seed 800000, --angle-mode auto):
 # mean pan F1 >= 0.281 (0.5.1 + 0.03) with each seed above 0.251, mean RGB F1 >= 0.584, mean outside
 # F1 (seed 950000, 0.3 m pan, 40-45 deg) >= 0.141, real-chip preview not worse by eye.
+# Tried 2026-12-25 (1000 steps, about 44 minutes on one thread) and not shipped (pan F1 0.249 and
+# 0.230): docs/model-card.md, "Tried and not shipped: stage 7".
 base: sensor_grey.yaml
 data:
   augment:
